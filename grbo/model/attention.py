@@ -1,0 +1,134 @@
+"""Gated attention over sparse neighbourhoods (reference section 3.1), in pure PyTorch.
+
+Instead of an edge list with scatter-softmax, every query gathers a fixed number ``n`` of
+neighbour keys (indices [.., n] plus a mask), so attention is a dense op over [.., n] and the cost
+grows with queries x n, never with the square of the scene. ``radius_neighbors`` finds the
+neighbours (nearest ``n`` inside a radius), chunked so that memory stays bounded.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from grbo.geometry import wrap_angle
+
+_CHUNK_ELEMENTS = 1 << 22  # distance entries per chunk of the neighbour search
+
+
+def radius_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighbors: int, *,
+                     query_valid: Tensor, key_valid: Tensor, exclude_self: bool = False) -> tuple[Tensor, Tensor]:
+    """The (at most) ``max_neighbors`` nearest valid keys within ``radius`` of each query.
+
+    query_xy [B, Q, 2], key_xy [B, N, 2] (same frame, metres), query_valid [B, Q], key_valid [B, N];
+    ``exclude_self`` drops key q for query q (queries and keys are the same set, Q = N).
+    Returns idx [B, Q, n] int64 into the key axis and mask [B, Q, n] bool, n = min(max, N) >= 1;
+    masked entries point at key 0. Distances are computed elementwise (not through a matmul) so
+    that the same query gives the same neighbours whatever the batch it sits in.
+    """
+    b, q, n_keys = query_xy.shape[0], query_xy.shape[1], key_xy.shape[1]
+    if n_keys == 0:
+        shape = (b, q, 1)
+        return (torch.zeros(shape, dtype=torch.long, device=query_xy.device),
+                torch.zeros(shape, dtype=torch.bool, device=query_xy.device))
+    n = min(max_neighbors, n_keys)
+    chunk = max(1, _CHUNK_ELEMENTS // max(1, b * n_keys))
+    idx_parts, mask_parts = [], []
+    for start in range(0, q, chunk):
+        qs = query_xy[:, start:start + chunk]
+        d2 = (qs.unsqueeze(2) - key_xy.unsqueeze(1)).square().sum(-1)  # [B, c, N]
+        bad = ~(key_valid.unsqueeze(1) & query_valid[:, start:start + chunk].unsqueeze(2))
+        bad = bad | (d2 > radius * radius)
+        if exclude_self:
+            rows = torch.arange(start, start + qs.shape[1], device=d2.device)
+            bad = bad | (rows.unsqueeze(1) == torch.arange(n_keys, device=d2.device)).unsqueeze(0)
+        d2 = d2.masked_fill(bad, float("inf"))
+        val, idx = d2.topk(n, dim=-1, largest=False, sorted=True)
+        ok = torch.isfinite(val)
+        idx_parts.append(idx.masked_fill(~ok, 0))
+        mask_parts.append(ok)
+    return torch.cat(idx_parts, 1), torch.cat(mask_parts, 1)
+
+
+def gather_rows(values: Tensor, idx: Tensor) -> Tensor:
+    """values [B, N, C], idx [B, Q, n] -> [B, Q, n, C] (values[b, idx[b, q, j]])."""
+    b, q, n = idx.shape
+    flat = idx.reshape(b, q * n, 1).expand(-1, -1, values.shape[-1])
+    return values.gather(1, flat).reshape(b, q, n, values.shape[-1])
+
+
+def relative_pose_features(src_xy: Tensor, src_heading: Tensor, dst_xy: Tensor, dst_heading: Tensor) -> Tensor:
+    """Edge features src -> dst: [distance, angle of (src - dst) in dst's heading frame, wrapped
+    heading difference src - dst]. xy [..., 2], heading [...] (broadcastable) -> [..., 3]."""
+    offset = src_xy - dst_xy
+    c, s = torch.cos(dst_heading), torch.sin(dst_heading)
+    along = offset[..., 0] * c + offset[..., 1] * s
+    across = offset[..., 1] * c - offset[..., 0] * s
+    dist = torch.sqrt(offset.square().sum(-1))
+    angle = torch.atan2(across, along)
+    return torch.stack([dist, angle, wrap_angle(src_heading - dst_heading)], -1)
+
+
+class GatedAttention(nn.Module):
+    """One SMART attention layer over gathered neighbours (pre-norm, gated update, FFN).
+
+    Queries ``x`` [..., h]; keys and values come pre-projected (``project_source``) and gathered
+    per query as [..., n, inner]; ``rel`` [..., n, h] is the relative (Fourier) embedding of each
+    edge, projected and added to keys and values; ``mask`` [..., n] marks real edges. A query
+    with no edge gets zero aggregated value (the gate then passes the skip projection).
+    """
+
+    def __init__(self, hidden_dim: int, num_heads: int, head_dim: int, dropout: float, *,
+                 bipartite: bool, has_rel: bool = True) -> None:
+        super().__init__()
+        h, inner = hidden_dim, num_heads * head_dim
+        self.num_heads, self.head_dim, self.scale = num_heads, head_dim, head_dim ** -0.5
+        self.norm_src = nn.LayerNorm(h)
+        self.norm_dst = nn.LayerNorm(h) if bipartite else self.norm_src
+        self.norm_rel = nn.LayerNorm(h) if has_rel else None
+        self.to_q = nn.Linear(h, inner)
+        self.to_k = nn.Linear(h, inner, bias=False)
+        self.to_v = nn.Linear(h, inner)
+        self.to_k_rel = nn.Linear(h, inner, bias=False) if has_rel else None
+        self.to_v_rel = nn.Linear(h, inner) if has_rel else None
+        self.to_s = nn.Linear(h, inner)
+        self.to_g = nn.Linear(inner + h, inner)
+        self.to_out = nn.Linear(inner, h)
+        self.attn_drop = nn.Dropout(dropout)
+        self.post_norm = nn.LayerNorm(h)
+        self.ff_pre_norm = nn.LayerNorm(h)
+        self.ff = nn.Sequential(nn.Linear(h, 4 * h), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                nn.Linear(4 * h, h))
+        self.ff_post_norm = nn.LayerNorm(h)
+
+    def project_source(self, x_src: Tensor) -> tuple[Tensor, Tensor]:
+        """Keys and values of source nodes: x_src [..., h] -> (k, v) [..., inner] each."""
+        xs = self.norm_src(x_src)
+        return self.to_k(xs), self.to_v(xs)
+
+    def forward(self, x: Tensor, k: Tensor, v: Tensor, rel: Tensor | None, mask: Tensor) -> Tensor:
+        """x [..., h], k, v [..., n, inner], rel [..., n, h] or None, mask [..., n] -> [..., h]."""
+        xd = self.norm_dst(x)
+        if rel is not None and self.norm_rel is not None:
+            r = self.norm_rel(rel)
+            k = k + self.to_k_rel(r)
+            v = v + self.to_v_rel(r)
+        hd, d = self.num_heads, self.head_dim
+        q = self.to_q(xd).unflatten(-1, (hd, d))  # [..., H, d]
+        k = k.unflatten(-1, (hd, d))  # [..., n, H, d]
+        score = (k * q.unsqueeze(-3)).sum(-1) * self.scale  # [..., n, H]
+        edge = mask.unsqueeze(-1)
+        score = score.masked_fill(~edge, torch.finfo(score.dtype).min)
+        att = torch.softmax(score, dim=-2) * edge.to(score.dtype)  # rows without edges -> 0
+        att = self.attn_drop(att)
+        m = (att.unsqueeze(-1) * v.unflatten(-1, (hd, d))).sum(-3).flatten(-2)  # [..., inner]
+        gate = torch.sigmoid(self.to_g(torch.cat([m, xd], -1)))
+        m = m + gate * (self.to_s(xd) - m)
+        x = x + self.post_norm(self.to_out(m))
+        return x + self.ff_post_norm(self.ff(self.ff_pre_norm(x)))
+
+
+def masked_fill_rows(x: Tensor, valid: Tensor) -> Tensor:
+    """Zero the rows of x [..., C] where valid [...] is False (keeps padded features finite)."""
+    return x * valid.unsqueeze(-1).to(x.dtype)
+

@@ -1,0 +1,102 @@
+"""Embedding blocks of the SMART decoder (reference section 3.1): MLP embedding, MLP layer and a
+Fourier embedding with learnable frequencies, plus the shared weight initialisation."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+_ROW_CHUNK = 1 << 16  # rows per chunk of the Fourier features
+MLP_EMBED_WIDTH = 128  # first hidden width of MLPEmbedding, fixed even when h = 64 (as in CAT-K)
+
+
+class MLPEmbedding(nn.Sequential):
+    """Linear(in, 128) - LN - ReLU - Linear(128, h) - LN - ReLU - Linear(h, h). [..., in] -> [..., h]."""
+
+    def __init__(self, in_dim: int, hidden_dim: int) -> None:
+        w = MLP_EMBED_WIDTH
+        super().__init__(nn.Linear(in_dim, w), nn.LayerNorm(w), nn.ReLU(inplace=True),
+                         nn.Linear(w, hidden_dim), nn.LayerNorm(hidden_dim), nn.ReLU(inplace=True),
+                         nn.Linear(hidden_dim, hidden_dim))
+
+
+class MLPLayer(nn.Sequential):
+    """Linear(in, h) - LN - ReLU - Linear(h, out). [..., in] -> [..., out]."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int) -> None:
+        super().__init__(nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.ReLU(inplace=True),
+                         nn.Linear(hidden_dim, out_dim))
+
+
+class FourierEmbedding(nn.Module):
+    """Fourier features of a D-component continuous vector with learnable frequencies.
+
+    Each component x_d gets F frequencies f_d: [cos(2 pi f_d x_d), sin(2 pi f_d x_d), x_d]
+    (2F + 1 values) -> Linear(2F+1, h) - LN - ReLU - Linear(h, h), one MLP per component (run as
+    one batched matmul); the D results are summed, optional categorical embeddings ([..., h]
+    each) are added, then LN - ReLU - Linear(h, h). Input [..., D] -> [..., h].
+    """
+
+    def __init__(self, input_dim: int, hidden_dim: int, num_freq_bands: int) -> None:
+        super().__init__()
+        d, h, n = input_dim, hidden_dim, 2 * num_freq_bands + 1
+        self.input_dim, self.hidden_dim = d, h
+        self.freqs = nn.Embedding(d, num_freq_bands)
+        self.w1 = nn.Parameter(torch.empty(d, n, h))
+        self.b1 = nn.Parameter(torch.zeros(d, h))
+        self.ln_weight = nn.Parameter(torch.ones(d, h))
+        self.ln_bias = nn.Parameter(torch.zeros(d, h))
+        self.w2 = nn.Parameter(torch.empty(d, h, h))
+        self.b2 = nn.Parameter(torch.zeros(d, h))
+        self.out = nn.Sequential(nn.LayerNorm(h), nn.ReLU(inplace=True), nn.Linear(h, h))
+        self.reset_component_mlps()
+
+    def reset_component_mlps(self) -> None:
+        """Xavier-uniform per component (each [n, h] slice is one Linear layer's weight)."""
+        for w in (self.w1, self.w2):
+            fan_in, fan_out = w.shape[1], w.shape[2]
+            bound = math.sqrt(6.0 / (fan_in + fan_out))
+            nn.init.uniform_(w, -bound, bound)
+        nn.init.zeros_(self.b1)
+        nn.init.zeros_(self.b2)
+        nn.init.ones_(self.ln_weight)
+        nn.init.zeros_(self.ln_bias)
+
+    def forward(self, x: Tensor, categorical: list[Tensor] | None = None) -> Tensor:
+        lead = x.shape[:-1]
+        flat = x.reshape(-1, self.input_dim)  # [E, D]
+        # chunked over rows: the [E, D, 2F+1] features are the largest intermediate
+        parts = [self._components(flat[i:i + _ROW_CHUNK]) for i in range(0, flat.shape[0], _ROW_CHUNK)]
+        out = (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)
+        for c in categorical or ():
+            out = out + c
+        return self.out(out)
+
+    def _components(self, x: Tensor) -> Tensor:
+        """x [E, D] -> sum over components of the per-component MLPs, [E, h]."""
+        angle = 2 * math.pi * x.unsqueeze(-1) * self.freqs.weight  # [E, D, F]
+        feats = torch.cat([angle.cos(), angle.sin(), x.unsqueeze(-1)], -1)  # [E, D, 2F+1]
+        hid = torch.bmm(feats.transpose(0, 1), self.w1).transpose(0, 1) + self.b1  # [E, D, h]
+        hid = F.layer_norm(hid, (self.hidden_dim,)) * self.ln_weight + self.ln_bias
+        hid = torch.relu(hid)
+        # sum_d hid_d @ w2_d as one matmul over the concatenated components
+        return hid.reshape(hid.shape[0], -1) @ self.w2.reshape(-1, self.hidden_dim) + self.b2.sum(0)
+
+
+def init_weights(module: nn.Module) -> None:
+    """Reference initialisation: Xavier-uniform linear weights, zero biases, LayerNorm (1, 0),
+    embedding tables N(0, 0.02). Apply with ``model.apply(init_weights)``."""
+    if isinstance(module, nn.Linear):
+        nn.init.xavier_uniform_(module.weight)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.LayerNorm):
+        nn.init.ones_(module.weight)
+        nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.Embedding):
+        nn.init.normal_(module.weight, mean=0.0, std=0.02)
+    elif isinstance(module, FourierEmbedding):
+        module.reset_component_mlps()

@@ -1,0 +1,304 @@
+"""SmartPolicy: the SMART-style decoder-only motion-token transformer (reference section 3).
+
+A map encoder (run once per scene) and L agent layers, each of temporal self-attention per
+agent (causal, at most ``span_slots`` back), map-to-agent attention and agent-agent attention
+at the same slot, all over sparse radius neighbourhoods with relative Fourier features. One
+head, shared across agent types, gives K logits; the output at slot s predicts slot s + 1.
+
+Two ways to run it that give the same logits: ``forward`` (teacher-forced, all slots at once)
+and ``begin`` / ``step`` (incremental; each step processes only the new slot and reads keys and
+values of earlier slots from a per-layer cache). Both go through ``_decode``.
+
+Shape letters: B scenes, G rollouts per scene, N = B*G rollout rows, A agents, T slots,
+S map segments, K tokens, h hidden width, n neighbours per query.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from grbo.constants import NUM_HISTORY_SLOTS, NUM_TOKEN_SLOTS
+from grbo.errors import ConfigError
+from grbo.model.attention import GatedAttention, gather_rows, masked_fill_rows, radius_neighbors, relative_pose_features
+from grbo.model.config import ModelConfig
+from grbo.model.embed import FourierEmbedding, MLPEmbedding, MLPLayer, init_weights
+from grbo.model.inputs import PolicyInputs
+
+NUM_POINT_TYPES, NUM_POLYGON_CLASSES, NUM_LIGHT_CLASSES = 10, 4, 5
+NUM_AGENT_KINDS = 4  # AgentKind incl. OTHER
+NUM_VOCAB_TYPES = 3
+
+
+@dataclass
+class MapEncoding:
+    """Encoded map of B scenes, reusable across rollouts and calls."""
+
+    feat: Tensor  # [B, S, h]
+    pose: Tensor  # [B, S, 3] segment start and orientation, working frame
+    valid: Tensor  # [B, S]
+    kv: list[tuple[Tensor, Tensor]]  # per agent layer: map-to-agent keys, values [B, S, inner]
+
+
+@dataclass
+class DecodeCache:
+    """State of incremental decoding for N = B*G rollout rows (mutated by ``step``)."""
+
+    map_enc: MapEncoding
+    group_size: int
+    table: Tensor  # [3, K, h] token embeddings
+    ttype: Tensor  # [N, A]
+    agent_cat: Tensor  # [N, A, 1, h] kind + shape embedding
+    goal: Tensor  # [N, A, 2]
+    goal_valid: Tensor  # [N, A]
+    pose: Tensor  # [N, A, 18, 3] poses of processed slots
+    keep: Tensor  # [N, A, 18] slots visible to temporal attention
+    k_t: list[Tensor]  # per layer [N, A, 18, inner]
+    v_t: list[Tensor]
+    t: int = 0  # next slot to process
+
+
+class SmartPolicy(nn.Module):
+    """Motion-token policy over a ``MotionVocab`` (``traj [3, K, 6, 3]``, ``contour [3, K, 6, 4, 2]``)."""
+
+    def __init__(self, cfg: ModelConfig, vocab: Any) -> None:
+        super().__init__()
+        k = int(vocab.contour.shape[1])
+        if cfg.vocab_size != k:
+            raise ConfigError(f"ModelConfig.vocab_size={cfg.vocab_size} but the vocabulary has {k} tokens")
+        self.cfg, self.vocab = cfg, vocab
+        h, fb = cfg.hidden_dim, cfg.num_freq_bands
+        box = vocab.contour[:, :, -1].reshape(NUM_VOCAB_TYPES, k, 8).float()
+        self.register_buffer("token_box", box, persistent=False)  # final box of each token
+        # map encoder
+        self.map_token_emb = MLPEmbedding(2 * cfg.map_shape_points, h)
+        self.map_point_type_emb = nn.Embedding(NUM_POINT_TYPES, h)
+        self.map_polygon_emb = nn.Embedding(NUM_POLYGON_CLASSES, h)
+        self.map_light_emb = nn.Embedding(NUM_LIGHT_CLASSES, h)
+        self.map_rel_emb = FourierEmbedding(3, h, fb)
+        self.map_layers = nn.ModuleList(self._attn(bipartite=False) for _ in range(cfg.num_map_layers))
+        # agent inputs
+        self.token_emb = nn.ModuleList(MLPEmbedding(8, h) for _ in range(NUM_VOCAB_TYPES))
+        self.kind_emb = nn.Embedding(NUM_AGENT_KINDS, h)
+        self.shape_emb = MLPLayer(3, h, h)
+        self.motion_emb = FourierEmbedding(2, h, fb)
+        self.fusion = MLPEmbedding(2 * h, h)
+        self.t_rel_emb = FourierEmbedding(4, h, fb)
+        self.pl2a_rel_emb = FourierEmbedding(3, h, fb)
+        self.a2a_rel_emb = FourierEmbedding(3, h, fb)
+        n = cfg.num_agent_layers
+        self.t_layers = nn.ModuleList(self._attn(bipartite=False) for _ in range(n))
+        self.pl2a_layers = nn.ModuleList(self._attn(bipartite=True) for _ in range(n))
+        self.a2a_layers = nn.ModuleList(self._attn(bipartite=False) for _ in range(n))
+        self.goal_emb = FourierEmbedding(2, h, fb) if cfg.use_goal else None
+        self.head = MLPLayer(h, h, k)
+        self.apply(init_weights)
+
+    def prepare(self, scn: Any) -> PolicyInputs:
+        """``build_inputs`` of a Scenario with this policy's vocabulary, on the policy's device."""
+        from grbo.model.inputs import build_inputs
+
+        dev = self.token_box.device
+        return build_inputs(scn.to(dev), self.vocab).to(dev)
+
+    def _attn(self, *, bipartite: bool) -> GatedAttention:
+        c = self.cfg
+        return GatedAttention(c.hidden_dim, c.num_heads, c.head_dim, c.dropout, bipartite=bipartite)
+
+    # ---- map encoder ------------------------------------------------------------------------
+    def encode_map(self, inp: PolicyInputs) -> MapEncoding:
+        """Encode the map segments of B scenes once: -> MapEncoding with feat [B, S, h]."""
+        c = self.cfg
+        xy, heading, valid = inp.map_xy, inp.map_heading, inp.map_valid
+        shape, cats = inp.map_shape.flatten(-2), (inp.map_point_type, inp.map_polygon, inp.map_light)
+        if xy.shape[1] == 0:  # keep one (invalid) segment so that gathers have a key to point at
+            b = xy.shape[0]
+            xy, heading, shape = xy.new_zeros(b, 1, 2), heading.new_zeros(b, 1), shape.new_zeros(b, 1, shape.shape[-1])
+            valid, cats = valid.new_zeros(b, 1), tuple(t.new_zeros(b, 1) for t in cats)
+        x = (self.map_token_emb(shape) + self.map_point_type_emb(cats[0]) + self.map_polygon_emb(cats[1])
+             + self.map_light_emb(cats[2]))
+        idx, mask = radius_neighbors(xy, xy, c.pl2pl_radius, c.pl2pl_max_neighbors,
+                                     query_valid=valid, key_valid=valid, exclude_self=True)
+        pose = torch.cat([xy, heading.unsqueeze(-1)], -1)
+        src = gather_rows(pose, idx)  # [B, S, n, 3]
+        rel = self.map_rel_emb(relative_pose_features(src[..., :2], src[..., 2], xy.unsqueeze(2),
+                                                      heading.unsqueeze(2)))
+        for layer in self.map_layers:
+            k, v = layer.project_source(x)
+            x = layer(x, gather_rows(k, idx), gather_rows(v, idx), rel, mask)
+        x = masked_fill_rows(x, valid)
+        kv = [layer.project_source(x) for layer in self.pl2a_layers]
+        return MapEncoding(feat=x, pose=pose, valid=valid, kv=kv)
+
+    def token_table(self) -> Tensor:
+        """[3, K, h] embedding of every token's final box, per vocabulary type."""
+        return torch.stack([emb(self.token_box[i]) for i, emb in enumerate(self.token_emb)])
+
+    # ---- teacher-forced ----------------------------------------------------------------------
+    def forward(self, inp: PolicyInputs, map_enc: MapEncoding | None = None) -> Tensor:
+        """Teacher-forced logits [B, A, T, K] over the T slots of ``inp`` (the output at slot s
+        predicts slot s + 1). ``map_enc`` reuses an encoding of the same B scenes."""
+        map_enc = map_enc if map_enc is not None else self.encode_map(inp)
+        t_all = inp.num_slots
+        table = self.token_table()
+        x = self._slot_input(table, inp.ttype.unsqueeze(-1), inp.token, inp.pose,
+                             _prev_pose(inp.pose), self._agent_cat(inp))
+        keep = self._keep(inp.valid)
+        slots = torch.arange(t_all, device=x.device)
+        t_edges = self._temporal_edges(inp.pose, keep, inp.pose, keep, slots)
+
+        def temporal_kv(layer_i: int, xs: Tensor, src: Tensor) -> tuple[Tensor, Tensor]:
+            k, v = self.t_layers[layer_i].project_source(xs)
+            return k[:, :, src], v[:, :, src]
+
+        x = self._decode(x, inp.pose, inp.valid, t_edges, temporal_kv, map_enc, group_size=1)
+        return self._logits(x, inp.pose, inp.goal.unsqueeze(2), inp.goal_valid.unsqueeze(2))
+
+    # ---- incremental -------------------------------------------------------------------------
+    def begin(self, inp: PolicyInputs, group_size: int = 1,
+              map_enc: MapEncoding | None = None) -> tuple[Tensor, DecodeCache]:
+        """Start G rollouts per scene from the two history slots.
+
+        Returns logits [B*G, A, K] for slot 2 (rows b*G .. b*G+G-1 are scene b) and the cache.
+        The map is encoded once per scene (or taken from ``map_enc``) and shared by its G rows.
+        """
+        map_enc = map_enc if map_enc is not None else self.encode_map(inp)
+        g = group_size
+        rep = (lambda t: t.repeat_interleave(g, 0)) if g > 1 else (lambda t: t)
+        n, a = inp.num_scenes * g, inp.num_agents
+        inner, dev = self.cfg.inner_dim, inp.pose.device
+        layers = self.cfg.num_agent_layers
+        cache = DecodeCache(
+            map_enc=map_enc, group_size=g, table=self.token_table(), ttype=rep(inp.ttype),
+            agent_cat=rep(self._agent_cat(inp)), goal=rep(inp.goal), goal_valid=rep(inp.goal_valid),
+            pose=inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, 3),
+            keep=torch.zeros(n, a, NUM_TOKEN_SLOTS, dtype=torch.bool, device=dev),
+            k_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)],
+            v_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)])
+        logits = None
+        for s in range(NUM_HISTORY_SLOTS):
+            logits = self.step(cache, rep(inp.token[:, :, s]), rep(inp.pose[:, :, s]), rep(inp.valid[:, :, s]))
+        assert logits is not None
+        return logits, cache
+
+    def step(self, cache: DecodeCache, token: Tensor, pose: Tensor, valid: Tensor) -> Tensor:
+        """Append one slot: token [N, A] int64, pose [N, A, 3] (working frame, the pose at the
+        token's end), valid [N, A] -> logits [N, A, K] predicting the next slot."""
+        t = cache.t
+        if t >= NUM_TOKEN_SLOTS:
+            raise ValueError(f"step: all {NUM_TOKEN_SLOTS} slots are already decoded")
+        cache.pose[:, :, t] = pose
+        cache.keep[:, :, t] = self._keep(valid)
+        prev = cache.pose[:, :, t - 1] if t > 0 else pose
+        x = self._slot_input(cache.table, cache.ttype, token, pose, prev, cache.agent_cat.squeeze(2))
+        x, pose_d, valid_d = x.unsqueeze(2), pose.unsqueeze(2), valid.unsqueeze(2)
+        slot = torch.tensor([t], device=x.device)
+        t_edges = self._temporal_edges(pose_d, cache.keep[:, :, t:t + 1], cache.pose, cache.keep, slot)
+
+        def temporal_kv(layer_i: int, xs: Tensor, src: Tensor) -> tuple[Tensor, Tensor]:
+            k, v = self.t_layers[layer_i].project_source(xs)  # [N, A, 1, inner]
+            cache.k_t[layer_i][:, :, t] = k[:, :, 0]
+            cache.v_t[layer_i][:, :, t] = v[:, :, 0]
+            return cache.k_t[layer_i][:, :, src], cache.v_t[layer_i][:, :, src]
+
+        x = self._decode(x, pose_d, valid_d, t_edges, temporal_kv, cache.map_enc, cache.group_size)
+        cache.t = t + 1
+        return self._logits(x, pose_d, cache.goal.unsqueeze(2), cache.goal_valid.unsqueeze(2)).squeeze(2)
+
+    # ---- shared pieces -------------------------------------------------------------------------
+    def _agent_cat(self, inp: PolicyInputs) -> Tensor:
+        """[B, A, 1, h] kind + real-shape embedding, added inside the motion embedding."""
+        return (self.kind_emb(inp.kind) + self.shape_emb(inp.size)).unsqueeze(2)
+
+    def _keep(self, valid: Tensor) -> Tensor:
+        """Training-time history dropping of (agent, slot) from the temporal graph."""
+        p = self.cfg.hist_drop_prob
+        if not self.training or p <= 0:
+            return valid
+        return valid & (torch.rand(valid.shape, device=valid.device) >= p)
+
+    def _slot_input(self, table: Tensor, ttype: Tensor, token: Tensor, pose: Tensor, prev: Tensor,
+                    agent_cat: Tensor) -> Tensor:
+        """Per (agent, slot) input: fuse(token embedding, motion embedding). token [..], pose and
+        prev [.., 3], ttype broadcastable to token, agent_cat broadcastable to [.., h] -> [.., h]."""
+        ttype = ttype.expand_as(token)
+        tok = table[ttype, token.clamp(0, table.shape[1] - 1)]
+        motion = pose[..., :2] - prev[..., :2]
+        c, s = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
+        along = motion[..., 0] * c + motion[..., 1] * s
+        across = motion[..., 1] * c - motion[..., 0] * s
+        feat = torch.stack([torch.sqrt(motion.square().sum(-1)), torch.atan2(across, along)], -1)
+        return self.fusion(torch.cat([tok, self.motion_emb(feat, [agent_cat])], -1))
+
+    def _temporal_edges(self, pose_dst: Tensor, keep_dst: Tensor, pose_all: Tensor, keep_all: Tensor,
+                        slots: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Causal edges from slots s-1 .. s-span of the same agent to each dst slot s.
+
+        pose_dst [R, A, T, 3], keep_dst [R, A, T], pose_all / keep_all over all slots [R, A, T', ...],
+        slots [T] absolute slot index of each dst. -> (src [T, span], mask [R, A, T, span],
+        rel [R, A, T, span, h])."""
+        offs = torch.arange(1, self.cfg.span_slots + 1, device=slots.device)
+        src = slots.unsqueeze(1) - offs  # [T, span]
+        ok = src >= 0
+        src = src.clamp(min=0)
+        mask = keep_dst.unsqueeze(-1) & keep_all[:, :, src] & ok
+        ps = pose_all[:, :, src]  # [R, A, T, span, 3]
+        feat = relative_pose_features(ps[..., :2], ps[..., 2], pose_dst[..., None, :2], pose_dst[..., None, 2])
+        gap = (-offs).to(feat.dtype).expand(feat.shape[:-1]).unsqueeze(-1)
+        return src, mask, self.t_rel_emb(torch.cat([feat, gap], -1))
+
+    def _decode(self, x: Tensor, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor],
+                temporal_kv: Any, map_enc: MapEncoding, group_size: int) -> Tensor:
+        """All agent layers. x [R, A, T, h], pose [R, A, T, 3], valid [R, A, T], R = B*G rows
+        (rows of one scene contiguous). ``temporal_kv(layer, x, src)`` gives gathered temporal
+        keys/values [R, A, T, span, inner]. -> [R, A, T, h]."""
+        c = self.cfg
+        r, a, t, h = x.shape
+        b = r // group_size
+        # map -> agent: queries of scene b are all its rows' agent slots, keys its map segments
+        q_pose, q_valid = pose.reshape(b, -1, 3), valid.reshape(b, -1)
+        m_idx, m_mask = radius_neighbors(q_pose[..., :2], map_enc.pose[..., :2], c.pl2a_radius,
+                                         c.pl2a_max_neighbors, query_valid=q_valid, key_valid=map_enc.valid)
+        src = gather_rows(map_enc.pose, m_idx)
+        m_rel = self.pl2a_rel_emb(relative_pose_features(src[..., :2], src[..., 2], q_pose[..., None, :2],
+                                                         q_pose[..., None, 2]))
+        # agent <-> agent at the same slot and rollout row
+        a_pose = pose.transpose(1, 2).reshape(r * t, a, 3)
+        a_valid = valid.transpose(1, 2).reshape(r * t, a)
+        a_idx, a_mask = radius_neighbors(a_pose[..., :2], a_pose[..., :2], c.a2a_radius, c.a2a_max_neighbors,
+                                         query_valid=a_valid, key_valid=a_valid, exclude_self=True)
+        src = gather_rows(a_pose, a_idx)
+        a_rel = self.a2a_rel_emb(relative_pose_features(src[..., :2], src[..., 2], a_pose[..., None, :2],
+                                                        a_pose[..., None, 2]))
+        t_src, t_mask, t_rel = t_edges
+        for i in range(c.num_agent_layers):
+            k, v = temporal_kv(i, x, t_src)
+            x = self.t_layers[i](x, k, v, t_rel, t_mask)
+            km, vm = map_enc.kv[i]
+            xm = x.reshape(b, -1, h)
+            x = self.pl2a_layers[i](xm, gather_rows(km, m_idx), gather_rows(vm, m_idx), m_rel, m_mask)
+            xa = x.reshape(r, a, t, h).transpose(1, 2).reshape(r * t, a, h)
+            k, v = self.a2a_layers[i].project_source(xa)
+            xa = self.a2a_layers[i](xa, gather_rows(k, a_idx), gather_rows(v, a_idx), a_rel, a_mask)
+            x = xa.reshape(r, t, a, h).transpose(1, 2)
+        return x
+
+    def _logits(self, x: Tensor, pose: Tensor, goal: Tensor, goal_valid: Tensor) -> Tensor:
+        """x [R, A, T, h] -> logits [R, A, T, K]; the goal embedding (if enabled) is added first.
+        goal [R, A, 1, 2] working frame, goal_valid [R, A, 1]."""
+        if self.goal_emb is not None:
+            rel = relative_pose_features(goal, pose[..., 2], pose[..., :2], pose[..., 2])[..., :2]
+            x = x + masked_fill_rows(self.goal_emb(rel), goal_valid.expand(rel.shape[:-1]))
+        return self.head(x)
+
+
+def _prev_pose(pose: Tensor) -> Tensor:
+    """Pose of the previous slot, [B, A, T, 3] (slot 0 uses itself: zero motion)."""
+    return torch.cat([pose[:, :, :1], pose[:, :, :-1]], 2)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

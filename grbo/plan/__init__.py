@@ -1,0 +1,1 @@
+"""Closed-loop receding-horizon planning with Best-of-N test-time scaling (method.md, section 5)."""

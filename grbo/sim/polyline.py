@@ -1,0 +1,100 @@
+"""Exact nearest-segment search over many polyline segments, with a chunked broad phase.
+
+Segments (scene frame, float32) are grouped into chunks of ``CHUNK`` consecutive segments, each
+with a bounding sphere. For each query the ``k`` chunks with the smallest lower bound are
+searched exactly; the answer is accepted when it beats the lower bound of every other chunk,
+otherwise that query falls back to a search over all segments. The result is therefore the same
+as a brute-force argmin (first index on ties), at a fraction of the cost for large maps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+CHUNK = 8
+_EPS = 1e-2  # metres of slack between the float32 exact distances and the recentred bounds
+
+
+@dataclass(frozen=True)
+class ChunkIndex:
+    """Bounding spheres of consecutive segment chunks. ``centre [C, D]`` (recentred by
+    ``origin [D]``), ``radius [C]``; segment s belongs to chunk s // CHUNK; ``num_segments``."""
+
+    origin: Tensor
+    centre: Tensor
+    radius: Tensor
+    num_segments: int
+
+
+def build_chunks(bound_points: Tensor, valid: Tensor) -> ChunkIndex:
+    """bound_points [S, P, D]: points whose hull contains what segment s can be measured to
+    (e.g. both endpoints); valid [S]. Invalid segments do not enlarge the spheres."""
+    s, p, d = bound_points.shape
+    pts = bound_points.double()
+    origin = pts[valid].reshape(-1, d).mean(0) if bool(valid.any()) else pts.new_zeros(d)
+    pad = (-s) % CHUNK
+    pts = torch.cat([pts - origin, pts.new_zeros(pad, p, d)], 0).reshape(-1, CHUNK * p, d)
+    ok = torch.cat([valid, valid.new_zeros(pad)]).reshape(-1, CHUNK, 1).expand(-1, CHUNK, p)
+    ok = ok.reshape(ok.shape[0], -1)
+    w = ok.double()[..., None]
+    centre = (pts * w).sum(1) / w.sum(1).clamp(min=1)
+    dist = torch.linalg.vector_norm(pts - centre[:, None], dim=-1).masked_fill(~ok, 0.0)
+    radius = dist.amax(1).masked_fill(~ok.any(1), float("-inf"))  # empty chunk: lb = inf
+    centre = centre.masked_fill(~ok.any(1)[:, None], 0.0)
+    return ChunkIndex(origin, centre.float(), (radius * (1 + 1e-6) + 1e-4).float(), s)
+
+
+DistFn = Callable[[Tensor, Tensor], Tensor]  # (query [Q, D'], segment ids [Q, M]) -> [Q, M]
+
+
+def nearest_segment(query: Tensor, bound_query: Tensor, index: ChunkIndex, dist_fn: DistFn,
+                    k: int = 6, block: int = 8192) -> Tensor:
+    """Argmin over all segments of ``dist_fn`` for each query (first index on ties).
+
+    query [Q, D'] is passed to ``dist_fn``; bound_query [Q, D] lives in the space of the chunk
+    spheres, where ``dist_fn >= |bound_query - nearest point of the sphere|`` must hold.
+    Returns segment indices [Q] int64.
+    """
+    out = []
+    for lo in range(0, query.shape[0], block):
+        out.append(_nearest_block(query[lo:lo + block], bound_query[lo:lo + block], index, dist_fn, k))
+    if not out:
+        return torch.zeros(0, dtype=torch.long, device=query.device)
+    return torch.cat(out)
+
+
+def _nearest_block(query: Tensor, bq: Tensor, index: ChunkIndex, dist_fn: DistFn, k: int) -> Tensor:
+    dev = query.device
+    c = index.centre.shape[0]
+    q = (bq.double() - index.origin.to(dev)).float()
+    lb = (torch.cdist(q, index.centre.to(dev)) - index.radius.to(dev)).clamp(min=0)  # [Q, C]
+    best = torch.zeros(q.shape[0], dtype=torch.long, device=dev)
+    todo = torch.arange(q.shape[0], device=dev)
+    while todo.numel() > 0:
+        kk = min(k, c)
+        vals, chunks = torch.topk(lb[todo], min(kk + 1, c), dim=1, largest=False)
+        cand = chunks[:, :kk].sort(1).values  # ascending chunk order keeps first-index tie breaking
+        seg = (cand[:, :, None] * CHUNK + torch.arange(CHUNK, device=dev)).reshape(todo.numel(), -1)
+        seg = seg.clamp(max=index.num_segments - 1)  # padding slots repeat the last segment
+        dist = dist_fn(query[todo], seg)
+        arg = dist.argmin(1)  # first minimum
+        best[todo] = seg.gather(1, arg[:, None])[:, 0]
+        if kk >= c:
+            break
+        # Accepted when no chunk outside the candidates can hold anything as close.
+        bad = ~(dist.gather(1, arg[:, None])[:, 0] + _EPS < vals[:, kk])
+        todo, k = todo[bad], k * 4
+    return best
+
+
+def _brute(query: Tensor, num_segments: int, dist_fn: DistFn, block: int = 256) -> Tensor:
+    out = []
+    ids = torch.arange(num_segments, device=query.device)
+    for lo in range(0, query.shape[0], block):
+        qb = query[lo:lo + block]
+        out.append(dist_fn(qb, ids.expand(qb.shape[0], -1)).argmin(1))
+    return torch.cat(out)

@@ -1,0 +1,166 @@
+"""The one rollout engine: B scenes x G rollouts x A agents x 16 token steps in one batched loop.
+
+The only Python loop is over token steps; agents and rollouts are tensor dimensions. The engine
+knows nothing of the model beyond this duck-typed protocol of the policy:
+
+- ``policy.vocab``: the motion vocabulary (``traj [3, K, 6, 3]``: x, y, heading at 0 .. 0.5 s in
+  the token-start frame);
+- ``policy.prepare(scn) -> inputs`` with ``pose [B, A, 18, 3]``, ``token``, ``valid``, ``ttype``,
+  ``sim_mask``, ``agent_mask``, ``gt_pose``, ``gt_valid`` in a working frame, and
+  ``to_working`` / ``to_scene`` (rigid frame maps);
+- ``policy.begin(inputs, G, map_enc) -> (logits [B*G, A, K], cache)`` and
+  ``policy.step(cache, token [B*G, A], pose [B*G, A, 3], valid [B*G, A]) -> logits``.
+
+Sampled tokens advance each agent by the token's motion from its current (tokenized) pose;
+agents not valid at step 10 stay put with ``token_valid`` False (WOSAC: no spawning).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from grbo.constants import CANONICAL_BOX, NUM_FUTURE_TOKENS, NUM_HISTORY_SLOTS, NUM_TOKEN_TYPES
+from grbo.data.scenario import Scenario
+from grbo.geometry import rotate, wrap_angle
+from grbo.sampling.base import Sampler, StepContext, bind
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """G rollouts per scene, contiguous: rows b*G .. b*G+G-1 come from scene b. Poses are
+    (x, y, heading) in the scene frame unless named ``*_work`` (the policy's working frame)."""
+
+    tokens: Tensor  # [B*G, A, 16] int64 sampled token per step (0 where not token_valid)
+    logp: Tensor  # [B*G, A, 16] float32 log-prob of the token under the policy's full softmax
+    entropy: Tensor  # [B*G, A, 16] float32 entropy (nats) of the policy's full softmax
+    token_valid: Tensor  # [B*G, A, 16] bool, agent simulated (valid at step 10)
+    pose: Tensor  # [B*G, A, 16, 3] pose at each token's end (steps 15, 20, ..., 90)
+    traj: Tensor  # [B*G, A, 80, 3] 10 Hz poses at steps 11 .. 90
+    pose_work: Tensor  # [B*G, A, 16, 3] ``pose`` in the working frame (for exact re-scoring)
+    group_size: int
+    inputs: Any  # the policy inputs of the B scenes (not expanded)
+    scn: Scenario | None  # the B*G repeated scenes (None when run from inputs only)
+    logits: Tensor | None = None  # [B*G, A, 16, K] when ``keep_logits``
+
+
+class RolloutEngine:
+    """Batched closed-loop unrolling of a token policy.
+
+    with_grad: build the autograd graph through the rollout (default off: RL trainers re-score
+    the sampled tokens teacher-forced). keep_logits: also return every step's logits.
+    The policy's train/eval mode is the caller's choice (evaluate in eval mode).
+    """
+
+    def __init__(self, *, with_grad: bool = False, keep_logits: bool = False,
+                 num_steps: int = NUM_FUTURE_TOKENS) -> None:
+        if not 1 <= num_steps <= NUM_FUTURE_TOKENS:
+            raise ValueError(f"num_steps={num_steps}: must be in 1..{NUM_FUTURE_TOKENS}")
+        self.with_grad, self.keep_logits, self.num_steps = with_grad, keep_logits, num_steps
+
+    def rollout(self, policy: Any, scn: Scenario | None, sampler: Sampler | str, group_size: int = 1, *,
+                gen: torch.Generator | None = None, inputs: Any = None, target: Tensor | str | None = None,
+                target_valid: Tensor | None = None, map_enc: Any = None, **sampler_kw: Any) -> Rollout:
+        """Unroll G = ``group_size`` rollouts of every scene.
+
+        sampler: a ``SAMPLERS`` name or function; ``sampler_kw`` are its options (k, temperature..).
+        gen: generator for all randomness of sampling (same seed -> same rollout).
+        inputs: prepared policy inputs (default ``policy.prepare(scn)``).
+        target: per-step poses for CAT-K / Warm-K samplers: ``"log"`` (the logged pose at each
+        token end) or a scene-frame tensor [B*G, A, 16, 3] with ``target_valid`` [B*G, A, 16].
+        map_enc: a cached ``policy.encode_map(inputs)`` of the same scenes.
+        """
+        if group_size < 1:
+            raise ValueError(f"group_size={group_size}: must be >= 1")
+        if inputs is None:
+            if scn is None:
+                raise ValueError("rollout: give scn or inputs")
+            inputs = policy.prepare(scn)
+        fn = bind(sampler, **sampler_kw)
+        with torch.set_grad_enabled(self.with_grad):
+            out = self._unroll(policy, inputs, fn, group_size, gen, *self._targets(inputs, group_size, target,
+                                                                                   target_valid), map_enc)
+        return Rollout(**out, group_size=group_size, inputs=inputs,
+                       scn=scn.repeat_interleave(group_size) if scn is not None else None)
+
+    def _targets(self, inp: Any, g: int, target: Tensor | str | None,
+                 valid: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
+        """Targets in the working frame, [B*G, A, 16, 3] and [B*G, A, 16]."""
+        if target is None:
+            return None, None
+        h = NUM_HISTORY_SLOTS
+        if isinstance(target, str):
+            if target != "log":
+                raise ValueError(f"target={target!r}: use 'log', a tensor or None")
+            t = inp.gt_pose[:, :, h:].repeat_interleave(g, 0)
+            return t, inp.gt_valid[:, :, h:].repeat_interleave(g, 0)
+        n, a = inp.num_scenes * g, inp.num_agents
+        if target.shape[:2] != (n, a) or target.shape[-1] != 3:
+            raise ValueError(f"target shape {tuple(target.shape)}: expected [{n}, {a}, 16, 3]")
+        if valid is None:
+            valid = torch.ones(target.shape[:-1], dtype=torch.bool, device=target.device)
+        return inp.to_working(target), valid
+
+    def _unroll(self, policy: Any, inp: Any, sampler: Sampler, g: int, gen: torch.Generator | None,
+                target: Tensor | None, target_valid: Tensor | None, map_enc: Any) -> dict[str, Any]:
+        rep = (lambda t: t.repeat_interleave(g, 0)) if g > 1 else (lambda t: t)
+        logits, cache = policy.begin(inp, g, map_enc)
+        n, a, k = logits.shape
+        dev = logits.device
+        traj_tab = policy.vocab.traj.to(device=dev, dtype=inp.pose.dtype)  # [3, K, 6, 3]
+        ttype = rep(inp.ttype)
+        active = rep(inp.sim_mask & inp.agent_mask)
+        box = torch.tensor([CANONICAL_BOX[i] for i in range(NUM_TOKEN_TYPES)], device=dev)[ttype]
+        pose = rep(inp.pose[:, :, NUM_HISTORY_SLOTS - 1])
+        rec: dict[str, list[Tensor]] = {key: [] for key in ("tokens", "logp", "entropy", "pose_work", "traj", "logits")}
+        for s in range(self.num_steps):
+            flat_pose, flat_type = pose.reshape(-1, 3), ttype.reshape(-1)
+            ctx = StepContext(
+                step=s, pose=flat_pose, ttype=flat_type, box=box.reshape(-1, 2), active=active.reshape(-1),
+                target=None if target is None else target[:, :, s].reshape(-1, 3),
+                target_valid=None if target_valid is None else target_valid[:, :, s].reshape(-1),
+                end_pose_fn=lambda ids, p=flat_pose, tt=flat_type: end_poses(p, tt, ids, traj_tab))
+            ids = sampler(logits.reshape(n * a, k), ctx, gen).reshape(n, a)
+            ids = torch.where(active, ids, torch.zeros_like(ids))
+            logp_all = torch.log_softmax(logits.float(), -1)
+            logp = logp_all.gather(-1, ids.unsqueeze(-1)).squeeze(-1)
+            entropy = -(logp_all.exp() * logp_all).sum(-1)
+            steps = advance(pose, ttype, ids, traj_tab)  # [N, A, 5, 3]
+            steps = torch.where(active[..., None, None], steps, pose.unsqueeze(2).expand_as(steps))
+            pose = steps[:, :, -1]
+            for key, val in (("tokens", ids), ("logp", logp * active), ("entropy", entropy * active),
+                             ("pose_work", pose), ("traj", steps)):
+                rec[key].append(val)
+            if self.keep_logits:
+                rec["logits"].append(logits)
+            if s + 1 < self.num_steps:
+                logits = policy.step(cache, ids, pose, active)
+        pose_work = torch.stack(rec["pose_work"], 2)
+        traj_work = torch.cat(rec["traj"], 2)
+        return dict(tokens=torch.stack(rec["tokens"], 2), logp=torch.stack(rec["logp"], 2),
+                    entropy=torch.stack(rec["entropy"], 2),
+                    token_valid=active.unsqueeze(-1).expand(-1, -1, self.num_steps).clone(),
+                    pose=inp.to_scene(pose_work), traj=inp.to_scene(traj_work), pose_work=pose_work,
+                    logits=torch.stack(rec["logits"], 2) if self.keep_logits else None)
+
+
+def advance(pose: Tensor, ttype: Tensor, token: Tensor, traj: Tensor) -> Tensor:
+    """Apply tokens: pose [..., 3], ttype and token [...] int64, traj [3, K, 6, 3] (token-start
+    frame) -> the token's 5 next 10 Hz poses [..., 5, 3] in pose's frame (the last is the new pose)."""
+    local = traj[ttype, token, 1:]  # [..., 5, 3]
+    return _compose(pose.unsqueeze(-2), local)
+
+
+def end_poses(pose: Tensor, ttype: Tensor, ids: Tensor, traj: Tensor) -> Tensor:
+    """Where candidate tokens end: pose [N, 3], ttype [N], ids [N, k] -> [N, k, 3]."""
+    local = traj[ttype.unsqueeze(-1), ids, -1]  # [N, k, 3]
+    return _compose(pose.unsqueeze(-2), local)
+
+
+def _compose(origin: Tensor, local: Tensor) -> Tensor:
+    """Poses ``local`` [..., 3] given in the frame of ``origin`` [..., 3] -> origin's frame."""
+    xy = rotate(local[..., :2], origin[..., 2:3].squeeze(-1)) + origin[..., :2]
+    return torch.cat([xy, wrap_angle(origin[..., 2:] + local[..., 2:])], -1)
