@@ -22,9 +22,11 @@ def make_scenario(xy: torch.Tensor, heading: torch.Tensor, valid: torch.Tensor |
         velocity[:, 0] = velocity[:, 1]
     xyz = torch.cat([xy, torch.zeros(a, NUM_STEPS, 1)], -1) * valid[..., None]
     agents = AgentTracks(
-        xyz=xyz[None].float(), heading=(heading * valid)[None].float(), velocity=(velocity * valid[..., None])[None].float(),
+        xyz=xyz[None].float(), heading=(heading * valid)[None].float(),
+        velocity=(velocity * valid[..., None])[None].float(),
         valid=valid[None], size=torch.tensor([[4.5, 2.0, 1.6]]).repeat(a, 1)[None], kind=kind[None],
-        object_id=torch.arange(a)[None], is_sdc=(torch.arange(a) == 0)[None], to_predict=torch.zeros(1, a, dtype=torch.bool),
+        object_id=torch.arange(a)[None], is_sdc=(torch.arange(a) == 0)[None],
+        to_predict=torch.zeros(1, a, dtype=torch.bool),
         of_interest=torch.zeros(1, a, dtype=torch.bool), mask=torch.ones(1, a, dtype=torch.bool))
     map_points = map_points or []
     p = len(map_points)
@@ -36,7 +38,8 @@ def make_scenario(xy: torch.Tensor, heading: torch.Tensor, valid: torch.Tensor |
     if len(pts) > 1:
         d[:-1] = torch.nn.functional.normalize(pts[1:] - pts[:-1], dim=-1)
     mp = MapPolylines(
-        points=pts3[None], point_dir=d[None], point_polyline=torch.repeat_interleave(torch.arange(p), lengths)[None],
+        points=pts3[None], point_dir=d[None],
+        point_polyline=torch.repeat_interleave(torch.arange(p), lengths)[None],
         point_valid=torch.ones(1, len(pts), dtype=torch.bool),
         kind=torch.tensor(map_kind or [0] * p, dtype=torch.long)[None],
         type=torch.tensor(map_type or [0] * p, dtype=torch.long)[None],
@@ -45,7 +48,8 @@ def make_scenario(xy: torch.Tensor, heading: torch.Tensor, valid: torch.Tensor |
         links=torch.zeros(1, 0, 3, dtype=torch.long), link_valid=torch.zeros(1, 0, dtype=torch.bool))
     sig = TrafficSignals(
         lane=torch.zeros(1, 0, dtype=torch.long), lane_id=torch.zeros(1, 0, dtype=torch.long),
-        state=torch.zeros(1, 0, NUM_STEPS, dtype=torch.long), valid=torch.zeros(1, 0, NUM_STEPS, dtype=torch.bool),
+        state=torch.zeros(1, 0, NUM_STEPS, dtype=torch.long),
+        valid=torch.zeros(1, 0, NUM_STEPS, dtype=torch.bool),
         stop_point=torch.zeros(1, 0, 3), mask=torch.zeros(1, 0, dtype=torch.bool))
     return Scenario(("handmade",), agents, mp, sig).validate()
 

@@ -9,15 +9,31 @@ import numpy as np
 import pytest
 
 from grbo.data import womd_proto as P
-from grbo.data.submission import SubmissionMetadata, build_submission, logged_trajectories, read_submission, \
-    required_object_ids, rollouts_array, scenario_rollouts, validate_scenario_rollouts, write_submission
+from grbo.data.submission import (
+    SubmissionMetadata,
+    build_submission,
+    logged_trajectories,
+    read_submission,
+    required_object_ids,
+    rollouts_array,
+    scenario_rollouts,
+    validate_scenario_rollouts,
+    write_submission,
+)
 from grbo.data.womd import read_scenarios
 from grbo.errors import DataError
 
 WOMD = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
-pytestmark = pytest.mark.skipif(not (WOMD / "test_submission.binproto").exists(), reason="shared WOMD data absent")
-META = SubmissionMetadata(account_name="someone@example.com", unique_method_name="grbo-test",
-                          num_model_parameters="7M", authors=["A. Author"], affiliation="Lab")
+pytestmark = pytest.mark.skipif(
+    not (WOMD / "test_submission.binproto").exists(), reason="shared WOMD data absent"
+)
+META = SubmissionMetadata(
+    account_name="someone@example.com",
+    unique_method_name="grbo-test",
+    num_model_parameters="7M",
+    authors=["A. Author"],
+    affiliation="Lab",
+)
 
 
 @pytest.fixture(scope="module")

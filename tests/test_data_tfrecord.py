@@ -100,3 +100,42 @@ def test_skip_bad_counts_and_logs(tmp_path, caplog):
         scenes = list(read_scenarios(tmp_path, skip_bad=True, stats=stats))
     assert len(scenes) == 2 and stats == {"read": 2, "skipped": 1}
     assert "b_garbage.tfrecord: record 0 at byte offset 0" in caplog.text
+
+
+@pytest.mark.skipif(not SCENE.exists(), reason="shared WOMD scenes absent")
+def test_nan_no_valid_and_short_scenes(tmp_path):
+    from grbo.data import womd_proto as P
+
+    raw = P.Scenario.FromString(next(tfr.iter_records(SCENE)).data)
+    nan = P.Scenario()
+    nan.CopyFrom(raw)
+    st = nan.tracks[3].states[10]
+    st.valid, st.center_x = True, float("nan")
+    empty = P.Scenario()
+    empty.CopyFrom(raw)
+    for tr in empty.tracks:
+        for s in tr.states:
+            s.valid = False
+    short = P.Scenario()
+    short.CopyFrom(raw)  # a test-split scene: 11 steps of history only
+    for tr in short.tracks:
+        del tr.states[11:]
+    del short.timestamps_seconds[11:]
+    del short.dynamic_map_states[11:]
+    path = tmp_path / "three.tfrecord"
+    offsets = tfr.write_records(path, [x.SerializeToString() for x in (nan, empty, short)])
+    with pytest.raises(
+        DataError,
+        match=rf"record 0 at byte offset 0: track 3 \(id {raw.tracks[3].id}\) "
+        r"has NaN/inf at step 10",
+    ):
+        list(read_scenarios(path))
+    stats: dict = {}
+    (scn,) = list(read_scenarios(path, skip_bad=True, stats=stats))
+    assert stats == {"read": 1, "skipped": 2}
+    assert scn.agents.valid[0, :, 11:].sum() == 0 and scn.agents.valid[0, :, :11].sum() > 0
+    assert scn.extras["offset"] == offsets[2] and scn.extras["record"] == 2
+    from grbo.data.dataset import ScenarioDataset
+
+    with pytest.raises(DataError, match=f"record 1 at byte offset {offsets[1]}: .* no valid agent state"):
+        ScenarioDataset(path)[1]

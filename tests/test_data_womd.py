@@ -13,18 +13,34 @@ import torch
 from grbo.constants import AgentKind, LinkKind, MapKind
 from grbo.data import womd_proto as P
 from grbo.data.tfrecord import iter_records
+from grbo.data.womd import (
+    read_scenarios,
+    scenario_from_bytes,
+    scenario_from_proto,
+    scenario_to_bytes,
+    scenario_to_proto,
+    write_scenarios,
+)
 from grbo.data.womd_proto import _ENUMS
-from grbo.data.womd import read_scenarios, scenario_from_bytes, scenario_from_proto, scenario_to_bytes, \
-    scenario_to_proto, write_scenarios
 
 WOMD = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
 pytestmark = pytest.mark.skipif(not (WOMD / "manifest.json").exists(), reason="shared WOMD scenes absent")
 
-_AGENT = {"vehicle": AgentKind.VEHICLE, "pedestrian": AgentKind.PEDESTRIAN, "cyclist": AgentKind.CYCLIST,
-          "other": AgentKind.OTHER}
-_MAPK = {"lane": MapKind.LANE, "road_line": MapKind.ROAD_LINE, "road_edge": MapKind.ROAD_EDGE,
-         "stop_sign": MapKind.STOP_SIGN, "crosswalk": MapKind.CROSSWALK, "speed_bump": MapKind.SPEED_BUMP,
-         "driveway": MapKind.DRIVEWAY}
+_AGENT = {
+    "vehicle": AgentKind.VEHICLE,
+    "pedestrian": AgentKind.PEDESTRIAN,
+    "cyclist": AgentKind.CYCLIST,
+    "other": AgentKind.OTHER,
+}
+_MAPK = {
+    "lane": MapKind.LANE,
+    "road_line": MapKind.ROAD_LINE,
+    "road_edge": MapKind.ROAD_EDGE,
+    "stop_sign": MapKind.STOP_SIGN,
+    "crosswalk": MapKind.CROSSWALK,
+    "speed_bump": MapKind.SPEED_BUMP,
+    "driveway": MapKind.DRIVEWAY,
+}
 
 
 @pytest.fixture(scope="module")
@@ -55,8 +71,9 @@ def test_all_17_load_and_match_manifest(manifest, scenes):
         assert a.xyz.shape[1] == m["num_tracks"]
         kinds = Counter(a.kind[0].tolist())
         for label, kind in _AGENT.items():
-            assert kinds.get(int(kind), 0) == m["tracks_by_type"][label] + (m["tracks_by_type"]["unset"]
-                                                                            if label == "other" else 0), name
+            assert kinds.get(int(kind), 0) == m["tracks_by_type"][label] + (
+                m["tracks_by_type"]["unset"] if label == "other" else 0
+            ), name
         mk = Counter(s.map.kind[0].tolist())
         for label, kind in _MAPK.items():
             assert mk.get(int(kind), 0) == m["map_features_by_kind"][label], (name, label)
@@ -67,9 +84,11 @@ def test_all_17_load_and_match_manifest(manifest, scenes):
         assert s.signals.lane.shape[1] == m["num_signal_controlled_lanes"]
         steps = torch.nonzero(s.signals.valid[0].any(0)).flatten().tolist()
         assert steps == m["traffic_light_time_indices"]
-        for key, kind, enum in (("lane_types", MapKind.LANE, "LaneCenter.LaneType"),
-                                ("road_line_types", MapKind.ROAD_LINE, "RoadLine.RoadLineType"),
-                                ("road_edge_types", MapKind.ROAD_EDGE, "RoadEdge.RoadEdgeType")):
+        for key, kind, enum in (
+            ("lane_types", MapKind.LANE, "LaneCenter.LaneType"),
+            ("road_line_types", MapKind.ROAD_LINE, "RoadLine.RoadLineType"),
+            ("road_edge_types", MapKind.ROAD_EDGE, "RoadEdge.RoadEdgeType"),
+        ):
             names = dict((v, k) for k, v in _ENUMS[enum])
             got = Counter(names[t] for t in s.map.type[0][s.map.kind[0] == kind].tolist())
             want = Counter({names[0] if k == "(unset)" else k: v for k, v in m[key].items()})
@@ -101,7 +120,9 @@ def test_details_of_the_rich_scene(scenes):
     assert kinds[LinkKind.STOP_SIGN_CONTROLS] > 0
     # link endpoints: successor goes from a lane to a lane
     succ = s.map.links[0][s.map.links[0, :, 2] == LinkKind.SUCCESSOR]
-    assert (s.map.kind[0][succ[:, 0]] == MapKind.LANE).all() and (s.map.kind[0][succ[:, 1]] == MapKind.LANE).all()
+    assert (s.map.kind[0][succ[:, 0]] == MapKind.LANE).all() and (
+        s.map.kind[0][succ[:, 1]] == MapKind.LANE
+    ).all()
     # size: the current-step box for valid agents
     a = s.agents
     assert (a.size[0][a.valid[0, :, 10]] > 0).all()

@@ -29,12 +29,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--out", required=True, metavar="VOCAB", help="output .npz")
     b.add_argument("--size", type=int, default=2048, help="tokens per type (default 2048)")
     b.add_argument("--tol", type=float, nargs="+", default=[0.05], metavar="M",
-                   help="disk radius in metres (mean corner distance): one value or vehicle pedestrian cyclist")
+                   help="disk radius in metres (mean corner distance): one value, or one per type "
+                        "(vehicle pedestrian cyclist)")
     b.add_argument("--seed", type=int, default=2)
     b.add_argument("--min-valid-steps", type=int, default=30)
     b.add_argument("--max-samples", type=int, default=204_800, help="per type")
     b.add_argument("--fill", choices=("kinematic", "repeat"), default="kinematic",
                    help="how to complete a type whose data runs out before --size tokens")
+    b.add_argument("--reserve", type=float, default=None,
+                   help="share of --size kept for kinematic tokens (default 0.25; 0 with --fill repeat)")
     b.set_defaults(func=_build)
 
     r = sub.add_parser("roundtrip", help="tokenize + detokenize logged scenes and report the error")
@@ -71,14 +74,18 @@ def _build(args: argparse.Namespace) -> int:
     tol = tuple(args.tol) * 3 if len(args.tol) == 1 else tuple(args.tol)
     if len(tol) != 3:
         raise ConfigError(f"--tol takes 1 or 3 values, got {len(args.tol)}: {args.tol}")
+    reserve = (0.0 if args.fill == "repeat" else 0.25) if args.reserve is None else args.reserve
     cfg = BuildConfig(size=args.size, tol=tol, seed=args.seed, min_valid_steps=args.min_valid_steps,
-                      max_samples=args.max_samples, fill=args.fill)
+                      max_samples=args.max_samples, fill=args.fill, reserve=reserve)
     t0 = time.perf_counter()
-    sources = list(args.data) + ([f"synthetic:{args.synthetic}@{args.synthetic_seed}"] if args.synthetic else [])
+    sources = list(args.data)
+    if args.synthetic:
+        sources.append(f"grbo.data.synth.generate({args.synthetic}, {args.synthetic_seed})")
     vocab = build_vocab(_scenes(args.data, args.synthetic, args.synthetic_seed), cfg, sources=sources)
     vocab.save(args.out)
     m = vocab.meta
-    print(f"wrote {args.out}: K={vocab.size} from {m['num_scenes']} scenes in {time.perf_counter() - t0:.1f} s")
+    seconds = time.perf_counter() - t0
+    print(f"wrote {args.out}: K={vocab.size} from {m['num_scenes']} scenes in {seconds:.1f} s")
     for t, name in enumerate(m["types"]):
         print(f"  {name}: {m['num_samples'][t]} samples -> {m['num_data_tokens'][t]} data tokens, "
               f"{m['num_fill_tokens'][t]} kinematic fill, {m['num_padding_tokens'][t]} padding")
@@ -98,7 +105,8 @@ def _roundtrip(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        print(f"{result['num_scenes']} scenes, vocabulary {result['vocab']} (K={vocab.size}), agents={args.agents}")
+        print(f"{result['num_scenes']} scenes, vocabulary {result['vocab']} (K={vocab.size}), "
+              f"agents={args.agents}")
         print(format_table(result))
     return 0
 

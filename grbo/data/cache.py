@@ -55,13 +55,14 @@ def encode_scene(scn: Scenario) -> bytes:
         offset += -(-arr.nbytes // 8) * 8
     extras = {k: scn.extras[k] for k in _EXTRA_KEYS if k in scn.extras}
     if "tracks_to_predict_difficulty" in extras:
-        extras["tracks_to_predict_difficulty"] = {str(k): int(v) for k, v in
-                                                  extras["tracks_to_predict_difficulty"].items()}
+        extras["tracks_to_predict_difficulty"] = {
+            str(k): int(v) for k, v in extras["tracks_to_predict_difficulty"].items()
+        }
     header = json.dumps({"scenario_id": scn.scenario_id[0], "arrays": specs, "extras": extras}).encode()
     header += b" " * (-(len(header) + _HEAD.size) % 8)
     body = bytearray(offset)
     for (_, _, _, off, nbytes), arr in zip(specs, arrays.values()):
-        body[off: off + nbytes] = np.ascontiguousarray(arr).tobytes()
+        body[off : off + nbytes] = np.ascontiguousarray(arr).tobytes()
     return _HEAD.pack(_MAGIC, VERSION, len(header)) + header + bytes(body)
 
 
@@ -72,8 +73,8 @@ def decode_scene(data: bytes, *, where: str = "<bytes>") -> Scenario:
     magic, version, hlen = _HEAD.unpack_from(data)
     if magic != _MAGIC or version != VERSION:
         raise DataError(f"{where}: not a grbo cache record (magic {magic!r}, version {version})")
-    header = json.loads(bytes(data[_HEAD.size: _HEAD.size + hlen]))
-    buf = bytearray(data[_HEAD.size + hlen:])  # writable, so torch.from_numpy shares it
+    header = json.loads(bytes(data[_HEAD.size : _HEAD.size + hlen]))
+    buf = bytearray(data[_HEAD.size + hlen :])  # writable, so torch.from_numpy shares it
     arrays = {"scenario_id": np.array([header["scenario_id"]])}
     for name, dtype, shape, off, nbytes in header["arrays"]:
         dt = np.dtype(dtype)
@@ -81,7 +82,9 @@ def decode_scene(data: bytes, *, where: str = "<bytes>") -> Scenario:
     scn = Scenario.from_numpy(arrays)
     extras = header.get("extras", {})
     if "tracks_to_predict_difficulty" in extras:
-        extras["tracks_to_predict_difficulty"] = {int(k): v for k, v in extras["tracks_to_predict_difficulty"].items()}
+        extras["tracks_to_predict_difficulty"] = {
+            int(k): v for k, v in extras["tracks_to_predict_difficulty"].items()
+        }
     scn.extras.update(extras)
     return scn
 
@@ -105,6 +108,14 @@ def _is_done(sidecar: Path, src: Path) -> bool:
     return meta.get("source_size") == st.st_size and meta.get("source_mtime_ns") == st.st_mtime_ns
 
 
+_COUNTER = None  # per-process shared scene counter (set by the pool initializer)
+
+
+def _init_worker(counter) -> None:
+    global _COUNTER
+    _COUNTER = counter
+
+
 def convert_shard(task: tuple[str, str, bool]) -> dict:
     """Convert one input TFRecord into one cache shard + sidecar; returns the sidecar dict."""
     src, dst, skip_bad = task
@@ -114,20 +125,39 @@ def convert_shard(task: tuple[str, str, bool]) -> dict:
         for scn in read_scenarios(src, skip_bad=skip_bad, stats=stats):
             w.write(encode_scene(scn))
             ids.append(scn.scenario_id[0])
+            if _COUNTER is not None:
+                with _COUNTER.get_lock():
+                    _COUNTER.value += 1
     st = os.stat(src)
-    meta = {"file": Path(dst).name, "source": str(src), "source_size": st.st_size,
-            "source_mtime_ns": st.st_mtime_ns, "num_scenes": len(ids), "skipped": stats.get("skipped", 0),
-            "bytes": os.path.getsize(dst), "offsets": w.offsets, "scenario_ids": ids}
+    meta = {
+        "file": Path(dst).name,
+        "source": str(src),
+        "source_size": st.st_size,
+        "source_mtime_ns": st.st_mtime_ns,
+        "num_scenes": len(ids),
+        "skipped": stats.get("skipped", 0),
+        "bytes": os.path.getsize(dst),
+        "offsets": w.offsets,
+        "scenario_ids": ids,
+    }
     atomic_write_json(f"{dst}.json", meta, indent=None)
     return meta
 
 
-def prepare(inputs: str | os.PathLike | Iterable, out_dir: str | os.PathLike, *, workers: int | None = None,
-            skip_bad: bool = False, progress: bool = True) -> dict:
+def prepare(
+    inputs: str | os.PathLike | Iterable,
+    out_dir: str | os.PathLike,
+    *,
+    workers: int | None = None,
+    skip_bad: bool = False,
+    progress: bool = True,
+) -> dict:
     """Convert Scenario TFRecords into the scene cache in ``out_dir`` (parallel, resumable).
 
-    Returns the index dict (also written to ``out_dir/index.json``): ``num_scenes``, ``skipped``,
-    ``shards`` (the sidecars), ``converted`` (shards done in this run), ``reused``.
+    One worker process per input shard at a time; the progress bar counts shards and shows the
+    scenes converted so far. Returns the index dict (also written to ``out_dir/index.json``):
+    ``num_scenes``, ``skipped``, ``shards`` (the sidecars), ``converted`` (shards done in this
+    run), ``reused`` (shards already finished by an earlier run).
     """
     files = expand_paths(inputs)
     out = Path(out_dir)
@@ -138,23 +168,36 @@ def prepare(inputs: str | os.PathLike | Iterable, out_dir: str | os.PathLike, *,
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
     from tqdm import tqdm
 
-    bar = tqdm(total=len(files), initial=len(files) - len(todo), unit="shard", desc="prepare",
-               disable=not progress, dynamic_ncols=True)
-    scenes = 0
+    bar = tqdm(
+        total=len(files),
+        initial=len(files) - len(todo),
+        unit="shard",
+        desc="prepare",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("q", 0)
     try:
         if workers == 1:
-            results = map(convert_shard, todo)
-            for meta in results:
-                scenes += meta["num_scenes"]
+            _init_worker(counter)
+            for _meta in map(convert_shard, todo):
                 bar.update(1)
-                bar.set_postfix(scenes=scenes)
+                bar.set_postfix(scenes=counter.value)
         else:
-            with mp.get_context("spawn").Pool(workers) as pool:
-                for meta in pool.imap_unordered(convert_shard, todo):
-                    scenes += meta["num_scenes"]
-                    bar.update(1)
-                    bar.set_postfix(scenes=scenes)
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(counter,)) as pool:
+                results = pool.imap_unordered(convert_shard, todo)
+                done = 0
+                while done < len(todo):
+                    try:
+                        results.next(timeout=0.5)
+                        done += 1
+                        bar.update(1)
+                    except mp.TimeoutError:
+                        pass
+                    bar.set_postfix(scenes=counter.value)
     finally:
+        _init_worker(None)
         bar.close()
     return write_index(out, dsts, converted=len(todo))
 
@@ -162,9 +205,16 @@ def prepare(inputs: str | os.PathLike | Iterable, out_dir: str | os.PathLike, *,
 def write_index(out: Path, dsts: list[Path], converted: int = 0) -> dict:
     """Merge the sidecars of ``dsts`` into ``out/index.json``."""
     shards = [json.loads(Path(f"{d}.json").read_text()) for d in dsts]
-    index = {"format": FORMAT, "version": VERSION, "num_scenes": sum(s["num_scenes"] for s in shards),
-             "skipped": sum(s["skipped"] for s in shards), "num_shards": len(shards),
-             "converted": converted, "reused": len(shards) - converted, "shards": shards}
+    index = {
+        "format": FORMAT,
+        "version": VERSION,
+        "num_scenes": sum(s["num_scenes"] for s in shards),
+        "skipped": sum(s["skipped"] for s in shards),
+        "num_shards": len(shards),
+        "converted": converted,
+        "reused": len(shards) - converted,
+        "shards": shards,
+    }
     atomic_write_json(out / "index.json", index, indent=None)
     return index
 

@@ -29,6 +29,7 @@ from grbo.data.womd import expand_paths, read_scenarios, scenario_from_bytes
 from grbo.errors import DataError
 from grbo.fsutil import atomic_write_json
 
+MAX_OPEN_FILES = 32  # per process, for random access over many shards
 PathsLike = str | os.PathLike | Iterable[str | os.PathLike]
 
 
@@ -45,8 +46,9 @@ class ScenarioDataset(Dataset):
     path where the TFRecord byte-offset index is stored and reused (keyed by file size / mtime).
     """
 
-    def __init__(self, paths: PathsLike, *, index_file: str | os.PathLike | None = None,
-                 check_crc: bool = True):
+    def __init__(
+        self, paths: PathsLike, *, index_file: str | os.PathLike | None = None, check_crc: bool = True
+    ):
         self.check_crc = check_crc
         cache_dir = _single_dir(paths)
         self.is_cache = cache_dir is not None
@@ -59,8 +61,9 @@ class ScenarioDataset(Dataset):
             self.files = expand_paths(paths)
             per_file = _tfrecord_index(self.files, index_file, check_crc)
             self._ids = None
-        self.file_index = np.concatenate([np.full(len(o), k, dtype=np.int32) for k, o in enumerate(per_file)]
-                                         or [np.zeros(0, np.int32)])
+        self.file_index = np.concatenate(
+            [np.full(len(o), k, dtype=np.int32) for k, o in enumerate(per_file)] or [np.zeros(0, np.int32)]
+        )
         self.record_index = np.concatenate([np.arange(len(o)) for o in per_file] or [np.zeros(0, np.int64)])
         self.offsets = np.concatenate(per_file or [np.zeros(0, np.int64)])
         self._handles: dict[int, object] = {}
@@ -77,9 +80,12 @@ class ScenarioDataset(Dataset):
     def _handle(self, k: int):
         if self._pid != os.getpid():  # forked worker: never share the parent's file objects
             self._handles, self._pid = {}, os.getpid()
-        f = self._handles.get(k)
+        f = self._handles.pop(k, None)
         if f is None:
-            f = self._handles[k] = open(self.files[k], "rb")  # noqa: SIM115
+            if len(self._handles) >= MAX_OPEN_FILES:  # close the least recently used shard
+                self._handles.pop(next(iter(self._handles))).close()
+            f = open(self.files[k], "rb")  # noqa: SIM115
+        self._handles[k] = f  # re-insert: dict order is recency order
         return f
 
     def __getitem__(self, i: int) -> Scenario:
@@ -90,7 +96,9 @@ class ScenarioDataset(Dataset):
         path = self.files[k]
         data = read_record(path, off, index=rec, check_crc=self.check_crc, f=self._handle(k))
         where = f"{path}: record {rec} at byte offset {off}"
-        scn = cache.decode_scene(data, where=where) if self.is_cache else scenario_from_bytes(data, where=where)
+        scn = (
+            cache.decode_scene(data, where=where) if self.is_cache else scenario_from_bytes(data, where=where)
+        )
         scn.extras.update(source=str(path), record=rec, offset=off)
         return scn
 
@@ -108,15 +116,34 @@ class ScenarioDataset(Dataset):
         """A seeded shuffle of the scene indices [N] (same for the same seed and epoch)."""
         return np.random.default_rng([seed, epoch]).permutation(len(self))
 
-    def loader(self, batch_size: int = 1, *, shuffle: bool = False, num_workers: int = 0, seed: int = 0,
-               drop_last: bool = False, **kwargs) -> DataLoader:
+    def loader(
+        self,
+        batch_size: int = 1,
+        *,
+        shuffle: bool = False,
+        num_workers: int = 0,
+        seed: int = 0,
+        drop_last: bool = False,
+        **kwargs,
+    ) -> DataLoader:
         """A DataLoader yielding collated ``Scenario`` batches."""
         gen = torch.Generator().manual_seed(seed)
-        return DataLoader(self, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers, generator=gen,
-                          drop_last=drop_last, collate_fn=collate, persistent_workers=num_workers > 0, **kwargs)
+        return DataLoader(
+            self,
+            batch_size=batch_size,
+            shuffle=shuffle,
+            num_workers=num_workers,
+            generator=gen,
+            drop_last=drop_last,
+            collate_fn=collate,
+            persistent_workers=num_workers > 0,
+            **kwargs,
+        )
 
 
-def _tfrecord_index(files: list[Path], index_file: str | os.PathLike | None, check_crc: bool) -> list[np.ndarray]:
+def _tfrecord_index(
+    files: list[Path], index_file: str | os.PathLike | None, check_crc: bool
+) -> list[np.ndarray]:
     saved: dict = {}
     if index_file and os.path.exists(index_file):
         try:
@@ -146,8 +173,16 @@ class ScenarioStream(IterableDataset):
     ``set_epoch`` between epochs. Cache directories and TFRecords both work.
     """
 
-    def __init__(self, paths: PathsLike, *, shuffle: bool = False, seed: int = 0, buffer: int = 64,
-                 skip_bad: bool = False, check_crc: bool = True):
+    def __init__(
+        self,
+        paths: PathsLike,
+        *,
+        shuffle: bool = False,
+        seed: int = 0,
+        buffer: int = 64,
+        skip_bad: bool = False,
+        check_crc: bool = True,
+    ):
         cache_dir = _single_dir(paths)
         self.cache_dir = cache_dir
         if cache_dir is not None:
@@ -166,7 +201,9 @@ class ScenarioStream(IterableDataset):
             return
         for f in files:
             for rec in iter_records(f, check_crc=self.check_crc):
-                scn = cache.decode_scene(rec.data, where=f"{f}: record {rec.index} at byte offset {rec.offset}")
+                scn = cache.decode_scene(
+                    rec.data, where=f"{f}: record {rec.index} at byte offset {rec.offset}"
+                )
                 yield scn
 
     def __iter__(self) -> Iterator[Scenario]:

@@ -39,7 +39,9 @@ _MAP_KINDS = [k.name.lower() for k in MapKind]
 
 def boxes_overlap(corners_a: Tensor, corners_b: Tensor) -> Tensor:
     """Strict separating-axis overlap of convex quadrilaterals. corners [N, 4, 2] -> [N] bool."""
-    edges = torch.cat([corners_a.roll(-1, -2) - corners_a, corners_b.roll(-1, -2) - corners_b], -2)  # [N, 8, 2]
+    edges = torch.cat(
+        [corners_a.roll(-1, -2) - corners_a, corners_b.roll(-1, -2) - corners_b], -2
+    )  # [N, 8, 2]
     axes = torch.stack([-edges[..., 1], edges[..., 0]], -1)[:, [0, 1, 4, 5]]  # 2 normals per box
     pa = torch.einsum("nkd,nad->nka", corners_a, axes)  # [N, 4 corners, 4 axes]
     pb = torch.einsum("nkd,nad->nka", corners_b, axes)
@@ -106,8 +108,10 @@ def _scene(scn: Scenario) -> dict:
         "accel": [accel[pair & (kind[:, None] == k)].numpy() for k in range(len(AgentKind))],
         "near": int(near.sum()),
         "turns": _turns(xy, heading, valid, kind),
-        "collide": np.bincount(kind[_overlapping_agents(xy, heading, ag.size[0][keep].double(), valid)].numpy(),
-                               minlength=len(AgentKind)),
+        "collide": np.bincount(
+            kind[_overlapping_agents(xy, heading, ag.size[0][keep].double(), valid)].numpy(),
+            minlength=len(AgentKind),
+        ),
         "map": np.bincount(mk.numpy(), minlength=len(MapKind)),
     }
 
@@ -133,27 +137,44 @@ def scene_stats(scenes: Iterable[Scenario]) -> dict:
     collide = np.sum([p["collide"] for p in per], 0)
 
     def per_scene(x: np.ndarray) -> dict:
-        return {"mean": round(float(x.mean()), 2), "p50": float(np.median(x)),
-                "p90": float(np.percentile(x, 90)), "max": int(x.max())}
+        return {
+            "mean": round(float(x.mean()), 2),
+            "p50": float(np.median(x)),
+            "p90": float(np.percentile(x, 90)),
+            "max": int(x.max()),
+        }
 
     return {
         "num_scenes": n,
         "num_agents": total_agents,
-        "agents_per_scene": {"all": per_scene(counts.sum(1)),
-                             **{name: per_scene(counts[:, k]) for k, name in enumerate(_KINDS)}},
-        "speed_mps": {name: _dist(np.concatenate([p["speed"][k] for p in per]), (10, 50, 90, 99))
-                      for k, name in enumerate(_KINDS)},
-        "accel_mps2": {name: _dist(np.concatenate([p["accel"][k] for p in per]), (1, 5, 50, 95, 99))
-                       for k, name in enumerate(_KINDS)},
+        "agents_per_scene": {
+            "all": per_scene(counts.sum(1)),
+            **{name: per_scene(counts[:, k]) for k, name in enumerate(_KINDS)},
+        },
+        "speed_mps": {
+            name: _dist(np.concatenate([p["speed"][k] for p in per]), (10, 50, 90, 99))
+            for k, name in enumerate(_KINDS)
+        },
+        "accel_mps2": {
+            name: _dist(np.concatenate([p["accel"][k] for p in per]), (1, 5, 50, 95, 99))
+            for k, name in enumerate(_KINDS)
+        },
         "near_moving_share": round(sum(p["near"] for p in per) / max(total_agents, 1), 4),
-        "turn_shares": {"moving_vehicles": int(turns.sum()),
-                        **{name: round(float(c / max(turns.sum(), 1)), 4)
-                           for name, c in zip(("straight", "left", "right"), turns)}},
+        "turn_shares": {
+            "moving_vehicles": int(turns.sum()),
+            **{
+                name: round(float(c / max(turns.sum(), 1)), 4)
+                for name, c in zip(("straight", "left", "right"), turns)
+            },
+        },
         "log_collision_share": round(int(collide.sum()) / max(total_agents, 1), 4),
-        "log_collision_share_by_kind": {name: round(float(collide[k] / max(counts[:, k].sum(), 1)), 4)
-                                        for k, name in enumerate(_KINDS)},
-        "map_features": {"per_scene_mean": {name: round(float(maps[:, k].mean()), 2) for k, name in enumerate(_MAP_KINDS)},
-                         "total": {name: int(maps[:, k].sum()) for k, name in enumerate(_MAP_KINDS)}},
+        "log_collision_share_by_kind": {
+            name: round(float(collide[k] / max(counts[:, k].sum(), 1)), 4) for k, name in enumerate(_KINDS)
+        },
+        "map_features": {
+            "per_scene_mean": {name: round(float(maps[:, k].mean()), 2) for k, name in enumerate(_MAP_KINDS)},
+            "total": {name: int(maps[:, k].sum()) for k, name in enumerate(_MAP_KINDS)},
+        },
     }
 
 
@@ -174,11 +195,14 @@ def format_stats(stats: dict) -> str:
                 lines.append(f"  {name:<11} n={d['n']:<8d} mean={d['mean']:.2f}  {qs}")
     ts = stats["turn_shares"]
     lines.append(f"near a moving agent (<{NEAR_RADIUS_M:g} m): {stats['near_moving_share']:.1%} of agents")
-    lines.append(f"turns ({ts['moving_vehicles']} moving vehicles): straight {ts['straight']:.1%}, "
-                 f"left {ts['left']:.1%}, right {ts['right']:.1%}")
+    lines.append(
+        f"turns ({ts['moving_vehicles']} moving vehicles): straight {ts['straight']:.1%}, "
+        f"left {ts['left']:.1%}, right {ts['right']:.1%}"
+    )
     by_kind = ", ".join(f"{k} {v:.2%}" for k, v in stats["log_collision_share_by_kind"].items())
     lines.append(f"log collision share: {stats['log_collision_share']:.2%} of agents ({by_kind})")
     mf = stats["map_features"]
-    lines.append("map features per scene (mean): " +
-                 ", ".join(f"{k} {v:g}" for k, v in mf["per_scene_mean"].items()))
+    lines.append(
+        "map features per scene (mean): " + ", ".join(f"{k} {v:g}" for k, v in mf["per_scene_mean"].items())
+    )
     return "\n".join(lines)

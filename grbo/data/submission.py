@@ -13,6 +13,7 @@ method and model size (``"200K"``-style) and answer the lidar / camera / pretrai
 from __future__ import annotations
 
 import io
+import math
 import os
 import re
 import tarfile
@@ -52,12 +53,16 @@ class SubmissionMetadata:
 
     def validate(self) -> SubmissionMetadata:
         if not self.account_name.strip():
-            raise DataError("submission metadata: account_name is empty (the e-mail registered at waymo.com/open)")
+            raise DataError(
+                "submission metadata: account_name is empty (the e-mail registered at waymo.com/open)"
+            )
         if not self.unique_method_name.strip():
             raise DataError("submission metadata: unique_method_name is empty")
         if not _PARAMS.match(self.num_model_parameters):
-            raise DataError(f"submission metadata: num_model_parameters {self.num_model_parameters!r} is not a "
-                            f"number with a K/M/B/T suffix (e.g. '7M')")
+            raise DataError(
+                f"submission metadata: num_model_parameters {self.num_model_parameters!r} is not a "
+                f"number with a K/M/B/T suffix (e.g. '7M')"
+            )
         return self
 
 
@@ -77,7 +82,7 @@ def logged_trajectories(scn: Scenario, num_rollouts: int = WOSAC_ROLLOUTS) -> to
     t = torch.arange(pose.shape[1])
     last = torch.where(valid, t, -1).cummax(1).values.clamp(min=0)  # last valid step so far
     held = torch.gather(pose, 1, last[..., None].expand(-1, -1, 4))
-    fut = held[:, CURRENT_INDEX + 1:]
+    fut = held[:, CURRENT_INDEX + 1 :]
     return fut[None].expand(num_rollouts, -1, -1, -1).contiguous()
 
 
@@ -88,8 +93,10 @@ def scenario_rollouts(scn: Scenario, traj, object_ids: Sequence[int] | None = No
     arr = traj.detach().cpu().numpy() if isinstance(traj, torch.Tensor) else np.asarray(traj)
     ids = list(required_object_ids(scn) if object_ids is None else object_ids)
     if arr.ndim != 4 or arr.shape[-1] not in (3, 4) or arr.shape[1] != len(ids):
-        raise DataError(f"scenario {scn.scenario_id[0]}: rollouts have shape {arr.shape}, expected "
-                        f"[G, {len(ids)}, {NUM_FUTURE_STEPS}, 4 or 3]")
+        raise DataError(
+            f"scenario {scn.scenario_id[0]}: rollouts have shape {arr.shape}, expected "
+            f"[G, {len(ids)}, {NUM_FUTURE_STEPS}, 4 or 3]"
+        )
     if arr.shape[-1] == 3:
         idx = {int(i): k for k, i in enumerate(scn.agents.object_id[0].tolist())}
         z0 = scn.agents.xyz[0, [idx.get(int(i), 0) for i in ids], CURRENT_INDEX, 2].numpy()
@@ -109,8 +116,13 @@ def scenario_rollouts(scn: Scenario, traj, object_ids: Sequence[int] | None = No
     return out
 
 
-def validate_scenario_rollouts(sr: P.ScenarioRollouts, scn: Scenario | None = None, *,
-                               num_rollouts: int = WOSAC_ROLLOUTS, num_steps: int = NUM_FUTURE_STEPS) -> None:
+def validate_scenario_rollouts(
+    sr: P.ScenarioRollouts,
+    scn: Scenario | None = None,
+    *,
+    num_rollouts: int = WOSAC_ROLLOUTS,
+    num_steps: int = NUM_FUTURE_STEPS,
+) -> None:
     """Raise DataError (naming scenario, joint scene, object, field) unless ``sr`` follows the rules."""
     if not sr.HasField("scenario_id") or not sr.scenario_id:
         raise DataError("ScenarioRollouts: missing scenario_id")
@@ -126,28 +138,43 @@ def validate_scenario_rollouts(sr: P.ScenarioRollouts, scn: Scenario | None = No
             for name in ("center_x", "center_y", "center_z", "heading"):
                 values = getattr(tr, name)
                 if len(values) != num_steps:
-                    raise DataError(f"{where}: joint scene {g}, object {tr.object_id}: {name} has "
-                                    f"{len(values)} values, expected {num_steps}")
-                if not np.isfinite(np.asarray(values, dtype=np.float32)).all():
+                    raise DataError(
+                        f"{where}: joint scene {g}, object {tr.object_id}: {name} has "
+                        f"{len(values)} values, expected {num_steps}"
+                    )
+                if not math.isfinite(sum(values)):  # NaN or inf anywhere makes the sum non-finite
                     raise DataError(f"{where}: joint scene {g}, object {tr.object_id}: {name} holds NaN/inf")
             if tr.object_id in seen:
                 raise DataError(f"{where}: joint scene {g}: object {tr.object_id} appears twice")
             if required is not None and tr.object_id not in required:
-                raise DataError(f"{where}: joint scene {g}: object {tr.object_id} is not a sim agent "
-                                f"(not valid at step {CURRENT_INDEX})")
+                raise DataError(
+                    f"{where}: joint scene {g}: object {tr.object_id} is not a sim agent "
+                    f"(not valid at step {CURRENT_INDEX})"
+                )
             seen.add(tr.object_id)
         if required is not None and required - seen:
             raise DataError(f"{where}: joint scene {g}: sim agents {sorted(required - seen)} are missing")
 
 
-def build_submission(rollouts: Iterable[P.ScenarioRollouts], meta: SubmissionMetadata) -> P.SimAgentsChallengeSubmission:
+def build_submission(
+    rollouts: Iterable[P.ScenarioRollouts], meta: SubmissionMetadata
+) -> P.SimAgentsChallengeSubmission:
     """One ``SimAgentsChallengeSubmission`` holding ``rollouts`` and the metadata fields."""
     meta.validate()
     sub = P.SimAgentsChallengeSubmission(submission_type=P.SIM_AGENTS_SUBMISSION)
     sub.scenario_rollouts.extend(rollouts)
-    for name in ("account_name", "unique_method_name", "num_model_parameters", "affiliation", "description",
-                 "method_link", "uses_lidar_data", "uses_camera_data", "uses_public_model_pretraining",
-                 "acknowledge_complies_with_closed_loop_requirement"):
+    for name in (
+        "account_name",
+        "unique_method_name",
+        "num_model_parameters",
+        "affiliation",
+        "description",
+        "method_link",
+        "uses_lidar_data",
+        "uses_camera_data",
+        "uses_public_model_pretraining",
+        "acknowledge_complies_with_closed_loop_requirement",
+    ):
         setattr(sub, name, getattr(meta, name))
     sub.authors.extend(meta.authors)
     sub.public_model_names.extend(meta.public_model_names)
@@ -200,14 +227,20 @@ class SubmissionWriter:
             os.replace(part, name)
             names.append(name)
         buf = io.BytesIO()
-        with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        with tarfile.open(fileobj=buf, mode="w:gz", compresslevel=1) as tar:  # floats barely compress
             for name in names:
                 tar.add(name, arcname=name.name)
         return atomic_write_bytes(self.out_dir / self.archive, buf.getvalue())
 
 
-def write_submission(out_dir: str | os.PathLike, items: Iterable[tuple[P.ScenarioRollouts, Scenario | None]],
-                     meta: SubmissionMetadata, *, per_shard: int = 16, archive: str = "submission.tar.gz") -> Path:
+def write_submission(
+    out_dir: str | os.PathLike,
+    items: Iterable[tuple[P.ScenarioRollouts, Scenario | None]],
+    meta: SubmissionMetadata,
+    *,
+    per_shard: int = 16,
+    archive: str = "submission.tar.gz",
+) -> Path:
     """Validate and write (rollouts, scene) pairs as a sharded, packed submission; returns the archive."""
     w = SubmissionWriter(Path(out_dir), meta, per_shard, archive)
     for sr, scn in items:

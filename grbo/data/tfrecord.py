@@ -71,8 +71,12 @@ def _tables_from_basis(basis: np.ndarray) -> np.ndarray:
 def _apply(tables: np.ndarray, reg: np.ndarray) -> np.ndarray:
     """Apply a linear map given as [4, 256] byte tables to registers [N] uint32."""
     m = np.uint32(0xFF)
-    return (tables[0][reg & m] ^ tables[1][(reg >> np.uint32(8)) & m]
-            ^ tables[2][(reg >> np.uint32(16)) & m] ^ tables[3][reg >> np.uint32(24)])
+    return (
+        tables[0][reg & m]
+        ^ tables[1][(reg >> np.uint32(8)) & m]
+        ^ tables[2][(reg >> np.uint32(16)) & m]
+        ^ tables[3][reg >> np.uint32(24)]
+    )
 
 
 def _shift_tables(k: int) -> np.ndarray:
@@ -163,27 +167,31 @@ def _where(path: str | os.PathLike, index: int, offset: int) -> str:
     return f"{path}: record {index} at byte offset {offset}"
 
 
-def _read_header(f: BinaryIO, path: str | os.PathLike, index: int, offset: int,
-                 file_size: int, check_crc: bool) -> int | None:
+def _read_header(
+    f: BinaryIO, path: str | os.PathLike, index: int, offset: int, file_size: int, check_crc: bool
+) -> int | None:
     """Read a record header; returns the payload length, None at a clean end of file."""
     head = f.read(_HEADER.size)
     if not head:
         return None
     if len(head) < _HEADER.size:
-        raise DataError(f"{_where(path, index, offset)}: truncated record header "
-                        f"({len(head)} of {_HEADER.size} bytes)")
+        raise DataError(
+            f"{_where(path, index, offset)}: truncated record header ({len(head)} of {_HEADER.size} bytes)"
+        )
     length, length_crc = _HEADER.unpack(head)
     if check_crc and masked_crc32c(head[:8]) != length_crc:
-        raise DataError(f"{_where(path, index, offset)}: length CRC mismatch (not a TFRecord file, "
-                        f"or corrupted)")
+        raise DataError(
+            f"{_where(path, index, offset)}: length CRC mismatch (not a TFRecord file, or corrupted)"
+        )
     if offset + _HEADER.size + length + _FOOTER.size > file_size:
-        raise DataError(f"{_where(path, index, offset)}: truncated record: header says {length} data "
-                        f"bytes but the file ends {file_size - offset - _HEADER.size} bytes later")
+        raise DataError(
+            f"{_where(path, index, offset)}: truncated record: header says {length} data "
+            f"bytes but the file ends {file_size - offset - _HEADER.size} bytes later"
+        )
     return length
 
 
-def iter_records(path: str | os.PathLike, *, check_crc: bool = True,
-                 start: int = 0) -> Iterator[Record]:
+def iter_records(path: str | os.PathLike, *, check_crc: bool = True, start: int = 0) -> Iterator[Record]:
     """Records of one TFRecord file in order, from byte offset ``start`` (a record boundary).
 
     Raises DataError (naming file, record index and byte offset) on a CRC mismatch or truncation.
@@ -223,8 +231,14 @@ def index_records(path: str | os.PathLike, *, check_crc: bool = True) -> np.ndar
     return np.asarray(offsets, dtype=np.int64)
 
 
-def read_record(path: str | os.PathLike, offset: int, *, index: int = -1, check_crc: bool = True,
-                f: BinaryIO | None = None) -> bytes:
+def read_record(
+    path: str | os.PathLike,
+    offset: int,
+    *,
+    index: int = -1,
+    check_crc: bool = True,
+    f: BinaryIO | None = None,
+) -> bytes:
     """Payload of the record whose header starts at ``offset`` (``f``: an already open file)."""
     own = f is None
     if own:

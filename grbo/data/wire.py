@@ -54,17 +54,22 @@ def decode_fixed(items: Sequence[bytes], spec: FieldSpec, cls: type, names: Sequ
     if n == 0:
         return out
     lens = np.fromiter(map(len, items), dtype=np.int64, count=n)
-    blob = np.frombuffer(b"".join(items), dtype=np.uint8)
-    offs = np.concatenate([[0], np.cumsum(lens)[:-1]])
-    order = np.argsort(lens, kind="stable")
+    if (lens == lens[0]).all():  # one length (e.g. all map points): no reordering needed
+        order = np.arange(n)
+        blob = np.frombuffer(b"".join(items), dtype=np.uint8)
+    else:
+        order = np.argsort(lens, kind="stable")
+        blob = np.frombuffer(b"".join([items[i] for i in order.tolist()]), dtype=np.uint8)
     sorted_lens = lens[order]
     bounds = np.flatnonzero(np.diff(sorted_lens)) + 1
-    starts = np.concatenate([[0], bounds])
-    ends = np.concatenate([bounds, [n]])
-    for s, e in zip(starts.tolist(), ends.tolist()):
+    starts = np.concatenate([[0], bounds]).tolist()
+    ends = np.concatenate([bounds, [n]]).tolist()
+    byte_pos = 0
+    for s, e in zip(starts, ends):
         length = int(sorted_lens[s])
         rows = order[s:e]
-        mat = blob[offs[rows][:, None] + np.arange(length)]  # [rows, length] bytes
+        mat = blob[byte_pos : byte_pos + length * (e - s)].reshape(e - s, length)  # [rows, length] bytes
+        byte_pos += length * (e - s)
         if length == 0:
             continue
         layout = _layout(bytes(mat[0]), spec)
@@ -74,14 +79,22 @@ def decode_fixed(items: Sequence[bytes], spec: FieldSpec, cls: type, names: Sequ
                 ok &= mat[:, pos] == tag
                 if kind == "b":
                     ok &= mat[:, pos + 1] < 0x80
-            good = mat[ok]
-            for pos, _tag, col, kind in layout:
+            all_ok = bool(ok.all())
+            good, dst = (mat, rows) if all_ok else (mat[ok], rows[ok])
+            block = np.empty((len(dst), len(layout)), dtype=np.float64)
+            for c, (pos, _tag, _col, kind) in enumerate(layout):
                 if kind == "b":
-                    out[rows[ok], col] = good[:, pos + 1] != 0
+                    block[:, c] = good[:, pos + 1] != 0
                 else:
                     size = _WIRE[kind][1]
-                    raw = np.ascontiguousarray(good[:, pos + 1: pos + 1 + size])
-                    out[rows[ok], col] = raw.view("<f8" if kind == "d" else "<f4")[:, 0]
+                    raw = np.ascontiguousarray(good[:, pos + 1 : pos + 1 + size])
+                    block[:, c] = raw.view("<f8" if kind == "d" else "<f4")[:, 0]
+            cols = [col for _pos, _tag, col, _kind in layout]
+            if all_ok and s == 0 and e == n and (rows == np.arange(n)).all() and len(set(cols)) == len(cols):
+                out[:, cols] = block
+            else:
+                for c, col in enumerate(cols):  # a repeated field: the last value wins, as in protobuf
+                    out[dst, col] = block[:, c]
         for r in rows[~ok].tolist():
             out[r] = _fallback(items[r], cls, names)
     return out
@@ -104,4 +117,4 @@ def encode_fixed(values: np.ndarray, fields: Sequence[tuple[int, str]]) -> list[
         rec[f"t{number}"] = (number << 3) | _WIRE[kind][0]
         rec[f"v{number}"] = values[:, c] != 0 if kind == "b" else values[:, c]
     buf = rec.tobytes()
-    return [buf[i: i + pos] for i in range(0, n * pos, pos)]
+    return [buf[i : i + pos] for i in range(0, n * pos, pos)]

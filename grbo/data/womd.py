@@ -12,7 +12,10 @@ per-signal work runs in Python. Conversion rules:
   repeated point), ``point_dir`` computed; links: lane exit lanes (SUCCESSOR), left / right
   neighbours, stop sign -> controlled lanes, ordered by kind, then source polyline;
 - signals: one row per controlled lane in order of first appearance in ``dynamic_map_states``,
-  with its state per step and its first ``stop_point``.
+  with its state per step and its first ``stop_point`` (``lane`` is -1 for a lane id the map
+  does not have; ``lane_id`` keeps the id);
+- ``extras``: ``timestamps``, ``tracks_to_predict_difficulty`` ({track index: level}) and, from
+  ``read_scenarios``, ``source`` / ``record`` / ``offset``.
 
 Scenes shorter than 91 steps (the WOMD test split has 11) are padded with invalid steps.
 """
@@ -40,16 +43,38 @@ from grbo.errors import DataError
 log = logging.getLogger(__name__)
 
 MPH_TO_MPS = 0.44704
-STATE_NAMES = ("center_x", "center_y", "center_z", "length", "width", "height", "heading",
-               "velocity_x", "velocity_y", "valid")
+STATE_NAMES = (
+    "center_x",
+    "center_y",
+    "center_z",
+    "length",
+    "width",
+    "height",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+    "valid",
+)
 _STATE_SPEC = {2 + i: (i, "d" if i < 3 else ("b" if i == 9 else "f")) for i in range(10)}
 POINT_NAMES = ("x", "y", "z")
 _POINT_SPEC = {1: (0, "d"), 2: (1, "d"), 3: (2, "d")}
-_POLY_FIELD = {"lane": "polyline", "road_line": "polyline", "road_edge": "polyline",
-               "crosswalk": "polygon", "speed_bump": "polygon", "driveway": "polygon"}
-_KIND = {"lane": MapKind.LANE, "road_line": MapKind.ROAD_LINE, "road_edge": MapKind.ROAD_EDGE,
-         "crosswalk": MapKind.CROSSWALK, "speed_bump": MapKind.SPEED_BUMP, "driveway": MapKind.DRIVEWAY,
-         "stop_sign": MapKind.STOP_SIGN}
+_POLY_FIELD = {
+    "lane": "polyline",
+    "road_line": "polyline",
+    "road_edge": "polyline",
+    "crosswalk": "polygon",
+    "speed_bump": "polygon",
+    "driveway": "polygon",
+}
+_KIND = {
+    "lane": MapKind.LANE,
+    "road_line": MapKind.ROAD_LINE,
+    "road_edge": MapKind.ROAD_EDGE,
+    "crosswalk": MapKind.CROSSWALK,
+    "speed_bump": MapKind.SPEED_BUMP,
+    "driveway": MapKind.DRIVEWAY,
+    "stop_sign": MapKind.STOP_SIGN,
+}
 TFRECORD_PATTERNS = ("*.tfrecord", "*.tfrecord-*", "*.tfrecords")
 
 
@@ -79,8 +104,13 @@ def expand_paths(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list
 
 
 # ---- reading ----------------------------------------------------------------------------
-def read_scenarios(paths: str | os.PathLike | Iterable[str | os.PathLike], *, skip_bad: bool = False,
-                   check_crc: bool = True, stats: dict | None = None) -> Iterator[Scenario]:
+def read_scenarios(
+    paths: str | os.PathLike | Iterable[str | os.PathLike],
+    *,
+    skip_bad: bool = False,
+    check_crc: bool = True,
+    stats: dict | None = None,
+) -> Iterator[Scenario]:
     """Scenes (B = 1 each) of WOMD Scenario TFRecords in file order.
 
     paths: a file, glob, directory or list of those. A bad record (CRC mismatch, truncation, a
@@ -106,7 +136,9 @@ def read_scenarios(paths: str | os.PathLike | Iterable[str | os.PathLike], *, sk
                 log.warning("skipping the rest of %s: %s", path, e)
                 break
             try:
-                scn = scenario_from_bytes(rec.data, where=f"{path}: record {rec.index} at byte offset {rec.offset}")
+                scn = scenario_from_bytes(
+                    rec.data, where=f"{path}: record {rec.index} at byte offset {rec.offset}"
+                )
             except DataError as e:
                 if not skip_bad:
                     raise
@@ -141,13 +173,21 @@ def scenario_from_proto(msg) -> Scenario:
 
 def _convert(raw, where: str) -> Scenario:
     if raw.HasField("current_time_index") and raw.current_time_index != CURRENT_INDEX:
-        raise DataError(f"{where}: current_time_index is {raw.current_time_index}, grbo needs {CURRENT_INDEX}")
+        raise DataError(
+            f"{where}: current_time_index is {raw.current_time_index}, grbo needs {CURRENT_INDEX}"
+        )
     agents = _agents(raw, where)
     mp, id_to_index = _map(raw, where)
     signals = _signals(raw, id_to_index)
-    extras = {"timestamps": list(raw.timestamps_seconds),
-              "tracks_to_predict_difficulty": {r.track_index: r.difficulty for r in raw.tracks_to_predict}}
-    return Scenario((raw.scenario_id,), agents, mp, signals, extras)
+    extras = {
+        "timestamps": list(raw.timestamps_seconds),
+        "tracks_to_predict_difficulty": {r.track_index: r.difficulty for r in raw.tracks_to_predict},
+    }
+    scn = Scenario((raw.scenario_id,), agents, mp, signals, extras)
+    try:
+        return scn.validate()
+    except ValueError as e:
+        raise DataError(f"{where}: {e}") from None
 
 
 def _agents(raw, where: str) -> AgentTracks:
@@ -189,11 +229,18 @@ def _agents(raw, where: str) -> AgentTracks:
         return torch.from_numpy(np.ascontiguousarray(x)).to(dtype).unsqueeze(0)
 
     return AgentTracks(
-        xyz=t(st[..., 0:3].astype(np.float32), torch.float32), heading=t(st[..., 6].astype(np.float32), torch.float32),
-        velocity=t(st[..., 7:9].astype(np.float32), torch.float32), valid=t(valid, torch.bool),
-        size=t(size.astype(np.float32), torch.float32), kind=t(kind, torch.int64), object_id=t(ids, torch.int64),
-        is_sdc=t(is_sdc, torch.bool), to_predict=t(to_predict, torch.bool), of_interest=t(of_interest, torch.bool),
-        mask=torch.ones(1, a, dtype=torch.bool))
+        xyz=t(st[..., 0:3].astype(np.float32), torch.float32),
+        heading=t(st[..., 6].astype(np.float32), torch.float32),
+        velocity=t(st[..., 7:9].astype(np.float32), torch.float32),
+        valid=t(valid, torch.bool),
+        size=t(size.astype(np.float32), torch.float32),
+        kind=t(kind, torch.int64),
+        object_id=t(ids, torch.int64),
+        is_sdc=t(is_sdc, torch.bool),
+        to_predict=t(to_predict, torch.bool),
+        of_interest=t(of_interest, torch.bool),
+        mask=torch.ones(1, a, dtype=torch.bool),
+    )
 
 
 def _map(raw, where: str) -> tuple[MapPolylines, dict[int, int]]:
@@ -240,13 +287,20 @@ def _map(raw, where: str) -> tuple[MapPolylines, dict[int, int]]:
 
     link_arr = np.asarray(links, dtype=np.int64).reshape(-1, 3)
     mp = MapPolylines(
-        points=t(points, torch.float32).reshape(1, -1, 3), point_dir=t(point_directions(points, owner), torch.float32),
-        point_polyline=t(owner, torch.int64), point_valid=torch.ones(1, len(owner), dtype=torch.bool),
-        kind=t(np.asarray(kinds, dtype=np.int64), torch.int64), type=t(np.asarray(types, dtype=np.int64), torch.int64),
-        feature_id=t(np.asarray(ids, dtype=np.int64), torch.int64), start=t(start, torch.int64),
-        length=t(length, torch.int64), speed_limit=t(np.asarray(speeds, dtype=np.float32), torch.float32),
-        valid=torch.ones(1, len(kinds), dtype=torch.bool), links=t(link_arr, torch.int64),
-        link_valid=torch.ones(1, len(link_arr), dtype=torch.bool))
+        points=t(points, torch.float32).reshape(1, -1, 3),
+        point_dir=t(point_directions(points, owner), torch.float32),
+        point_polyline=t(owner, torch.int64),
+        point_valid=torch.ones(1, len(owner), dtype=torch.bool),
+        kind=t(np.asarray(kinds, dtype=np.int64), torch.int64),
+        type=t(np.asarray(types, dtype=np.int64), torch.int64),
+        feature_id=t(np.asarray(ids, dtype=np.int64), torch.int64),
+        start=t(start, torch.int64),
+        length=t(length, torch.int64),
+        speed_limit=t(np.asarray(speeds, dtype=np.float32), torch.float32),
+        valid=torch.ones(1, len(kinds), dtype=torch.bool),
+        links=t(link_arr, torch.int64),
+        link_valid=torch.ones(1, len(link_arr), dtype=torch.bool),
+    )
     return mp, id_to_index
 
 
@@ -293,9 +347,13 @@ def _signals(raw, id_to_index: dict[int, int]) -> TrafficSignals:
     lane_ids = np.fromiter(row_of.keys(), dtype=np.int64, count=n)
     lane = np.asarray([id_to_index.get(int(i), -1) for i in lane_ids], dtype=np.int64)
     return TrafficSignals(
-        lane=torch.from_numpy(lane).unsqueeze(0), lane_id=torch.from_numpy(lane_ids).unsqueeze(0),
-        state=torch.from_numpy(state).unsqueeze(0), valid=torch.from_numpy(valid).unsqueeze(0),
-        stop_point=torch.from_numpy(stop.astype(np.float32)).unsqueeze(0), mask=torch.ones(1, n, dtype=torch.bool))
+        lane=torch.from_numpy(lane).unsqueeze(0),
+        lane_id=torch.from_numpy(lane_ids).unsqueeze(0),
+        state=torch.from_numpy(state).unsqueeze(0),
+        valid=torch.from_numpy(valid).unsqueeze(0),
+        stop_point=torch.from_numpy(stop.astype(np.float32)).unsqueeze(0),
+        mask=torch.ones(1, n, dtype=torch.bool),
+    )
 
 
 # ---- writing ----------------------------------------------------------------------------

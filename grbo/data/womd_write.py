@@ -18,12 +18,29 @@ from grbo.data.wire import encode_fixed
 from grbo.errors import DataError
 
 MPH_TO_MPS = 0.44704
-_STATE_FIELDS = [(2, "d"), (3, "d"), (4, "d"), (5, "f"), (6, "f"), (7, "f"), (8, "f"), (9, "f"), (10, "f"), (11, "b")]
+_STATE_FIELDS = [
+    (2, "d"),
+    (3, "d"),
+    (4, "d"),
+    (5, "f"),
+    (6, "f"),
+    (7, "f"),
+    (8, "f"),
+    (9, "f"),
+    (10, "f"),
+    (11, "b"),
+]
 _POINT_FIELDS = [(1, "d"), (2, "d"), (3, "d")]
 _INVALID_STATE = b"\x58\x00"  # valid: false
-_SUB = {MapKind.LANE: "lane", MapKind.ROAD_LINE: "road_line", MapKind.ROAD_EDGE: "road_edge",
-        MapKind.CROSSWALK: "crosswalk", MapKind.SPEED_BUMP: "speed_bump", MapKind.DRIVEWAY: "driveway",
-        MapKind.STOP_SIGN: "stop_sign"}
+_SUB = {
+    MapKind.LANE: "lane",
+    MapKind.ROAD_LINE: "road_line",
+    MapKind.ROAD_EDGE: "road_edge",
+    MapKind.CROSSWALK: "crosswalk",
+    MapKind.SPEED_BUMP: "speed_bump",
+    MapKind.DRIVEWAY: "driveway",
+    MapKind.STOP_SIGN: "stop_sign",
+}
 
 
 def scene_to_raw(scn: Scenario) -> P.RawScenario:
@@ -61,7 +78,7 @@ def _write_tracks(raw, scn: Scenario) -> None:
         tr = raw.tracks.add()
         tr.id = ids[i]
         tr.object_type = kinds[i] + 1
-        tr.states.extend(states[i * t: (i + 1) * t])
+        tr.states.extend(states[i * t : (i + 1) * t])
     sdc = np.flatnonzero(ag.is_sdc[0].numpy())
     if len(sdc):
         raw.sdc_track_index = int(sdc[0])
@@ -98,11 +115,11 @@ def _write_map(raw, scn: Scenario) -> None:
             sub.lane.extend(out[LinkKind.STOP_SIGN_CONTROLS].get(p, []))
             continue
         if kind in (MapKind.CROSSWALK, MapKind.SPEED_BUMP, MapKind.DRIVEWAY):
-            sub.polygon.extend(point_bytes[s: s + n])
+            sub.polygon.extend(point_bytes[s : s + n])
             if not n:
                 sub.SetInParent()
             continue
-        sub.polyline.extend(point_bytes[s: s + n])
+        sub.polyline.extend(point_bytes[s : s + n])
         if types[p]:
             sub.type = types[p]
         if not n and not types[p]:

@@ -9,6 +9,7 @@ neighbours (nearest ``n`` inside a radius), chunked so that memory stays bounded
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from grbo.geometry import wrap_angle
@@ -22,8 +23,10 @@ def radius_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighb
 
     query_xy [B, Q, 2], key_xy [B, N, 2] (same frame, metres), query_valid [B, Q], key_valid [B, N];
     ``exclude_self`` drops key q for query q (queries and keys are the same set, Q = N).
-    Returns idx [B, Q, n] int64 into the key axis and mask [B, Q, n] bool, n = min(max, N) >= 1;
-    masked entries point at key 0. Distances are computed elementwise (not through a matmul) so
+    Returns idx [B, Q, n] int64 into the key axis and mask [B, Q, n] bool, nearest first; n is
+    the largest neighbour count of any query (>= 1, <= max_neighbors): columns no query uses are
+    trimmed, so sparse scenes pay for the neighbours they have, not for the cap. Masked entries
+    point at key 0. Distances are computed elementwise (not through a matmul) so
     that the same query gives the same neighbours whatever the batch it sits in.
     """
     b, q, n_keys = query_xy.shape[0], query_xy.shape[1], key_xy.shape[1]
@@ -47,7 +50,9 @@ def radius_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighb
         ok = torch.isfinite(val)
         idx_parts.append(idx.masked_fill(~ok, 0))
         mask_parts.append(ok)
-    return torch.cat(idx_parts, 1), torch.cat(mask_parts, 1)
+    idx, mask = torch.cat(idx_parts, 1), torch.cat(mask_parts, 1)
+    used = max(1, int(mask.sum(-1).max())) if mask.numel() else 1
+    return idx[..., :used], mask[..., :used]
 
 
 def gather_rows(values: Tensor, idx: Tensor) -> Tensor:
@@ -73,9 +78,13 @@ class GatedAttention(nn.Module):
     """One SMART attention layer over gathered neighbours (pre-norm, gated update, FFN).
 
     Queries ``x`` [..., h]; keys and values come pre-projected (``project_source``) and gathered
-    per query as [..., n, inner]; ``rel`` [..., n, h] is the relative (Fourier) embedding of each
-    edge, projected and added to keys and values; ``mask`` [..., n] marks real edges. A query
-    with no edge gets zero aggregated value (the gate then passes the skip projection).
+    per query as [..., n, inner]; the relative (Fourier) embedding r of each edge enters as
+    to_k_rel(LN(r)) and to_v_rel(LN(r)) added to keys and values (reference 3.1), computed
+    without materialising them per edge: the projections are moved to the query side (the dot
+    product with q) and to the aggregated side (after the attention-weighted sum), which is
+    exact and costs h x heads instead of h x inner per edge. ``mask`` [..., n] marks real
+    edges. A query with no edge gets zero aggregated value (the gate then passes the skip
+    projection).
     """
 
     def __init__(self, hidden_dim: int, num_heads: int, head_dim: int, dropout: float, *,
@@ -107,25 +116,47 @@ class GatedAttention(nn.Module):
         return self.to_k(xs), self.to_v(xs)
 
     def forward(self, x: Tensor, k: Tensor, v: Tensor, rel: Tensor | None, mask: Tensor) -> Tensor:
-        """x [..., h], k, v [..., n, inner], rel [..., n, h] or None, mask [..., n] -> [..., h]."""
+        """x [..., h], k, v [..., n, inner], rel [..., n, h] the edges' relative embedding already
+        normalised by ``normalize_rel`` (or None), mask [..., n] -> [..., h]."""
         xd = self.norm_dst(x)
-        if rel is not None and self.norm_rel is not None:
-            r = self.norm_rel(rel)
-            k = k + self.to_k_rel(r)
-            v = v + self.to_v_rel(r)
         hd, d = self.num_heads, self.head_dim
         q = self.to_q(xd).unflatten(-1, (hd, d))  # [..., H, d]
-        k = k.unflatten(-1, (hd, d))  # [..., n, H, d]
-        score = (k * q.unsqueeze(-3)).sum(-1) * self.scale  # [..., n, H]
+        score = (k.unflatten(-1, (hd, d)) * q.unsqueeze(-3)).sum(-1)  # [..., n, H]
+        if rel is not None:
+            wk, bk, wv, bv = self._rel_weights()
+            # q . (Wk r + bk) = (Wk^T q) . r + q . bk: per query, not per edge
+            q_rel = torch.einsum("...hd,hdc->...hc", q, wk)  # [..., H, h]
+            score = score + torch.matmul(rel, q_rel.transpose(-1, -2)) + (q * bk).sum(-1).unsqueeze(-2)
         edge = mask.unsqueeze(-1)
-        score = score.masked_fill(~edge, torch.finfo(score.dtype).min)
+        score = score.masked_fill(~edge, torch.finfo(score.dtype).min) * self.scale
         att = torch.softmax(score, dim=-2) * edge.to(score.dtype)  # rows without edges -> 0
-        att = self.attn_drop(att)
-        m = (att.unsqueeze(-1) * v.unflatten(-1, (hd, d))).sum(-3).flatten(-2)  # [..., inner]
+        att = self.attn_drop(att)  # [..., n, H]
+        m = torch.einsum("...nh,...nhd->...hd", att, v.unflatten(-1, (hd, d)))
+        if rel is not None:
+            # sum_e a_e (Wv r_e + bv) = Wv (sum_e a_e r_e) + bv sum_e a_e
+            r_sum = torch.matmul(att.transpose(-1, -2), rel)  # [..., H, h]
+            m = m + torch.einsum("...hc,hdc->...hd", r_sum, wv) + att.sum(-2).unsqueeze(-1) * bv
+        m = m.flatten(-2)  # [..., inner]
         gate = torch.sigmoid(self.to_g(torch.cat([m, xd], -1)))
         m = m + gate * (self.to_s(xd) - m)
         x = x + self.post_norm(self.to_out(m))
         return x + self.ff_post_norm(self.ff(self.ff_pre_norm(x)))
+
+    def _rel_weights(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The relative projections with this layer's LayerNorm affine folded in:
+        W (g * n + b) = (W diag g) n + W b. -> wk, wv [H, d, h]; bk, bv [H, d]."""
+        assert self.norm_rel is not None and self.to_k_rel is not None and self.to_v_rel is not None
+        g, b = self.norm_rel.weight, self.norm_rel.bias
+        shape = (self.num_heads, self.head_dim)
+        wk, wv = self.to_k_rel.weight, self.to_v_rel.weight  # [inner, h]
+        return ((wk * g).unflatten(0, shape), (wk @ b).unflatten(0, shape),
+                (wv * g).unflatten(0, shape), (wv @ b + self.to_v_rel.bias).unflatten(0, shape))
+
+
+def normalize_rel(rel: Tensor) -> Tensor:
+    """LayerNorm without affine of edge embeddings [..., h]: done once and shared by every layer
+    (each layer's affine is folded into its projections, ``GatedAttention._rel_weights``)."""
+    return F.layer_norm(rel, rel.shape[-1:])
 
 
 def masked_fill_rows(x: Tensor, valid: Tensor) -> Tensor:

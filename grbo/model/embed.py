@@ -70,20 +70,31 @@ class FourierEmbedding(nn.Module):
         flat = x.reshape(-1, self.input_dim)  # [E, D]
         # chunked over rows: the [E, D, 2F+1] features are the largest intermediate
         parts = [self._components(flat[i:i + _ROW_CHUNK]) for i in range(0, flat.shape[0], _ROW_CHUNK)]
+        if not parts:  # no rows (e.g. no edges at all)
+            parts = [flat.new_zeros(0, self.hidden_dim)]
         out = (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)
         for c in categorical or ():
             out = out + c
         return self.out(out)
 
     def _components(self, x: Tensor) -> Tensor:
-        """x [E, D] -> sum over components of the per-component MLPs, [E, h]."""
-        angle = 2 * math.pi * x.unsqueeze(-1) * self.freqs.weight  # [E, D, F]
-        feats = torch.cat([angle.cos(), angle.sin(), x.unsqueeze(-1)], -1)  # [E, D, 2F+1]
-        hid = torch.bmm(feats.transpose(0, 1), self.w1).transpose(0, 1) + self.b1  # [E, D, h]
-        hid = F.layer_norm(hid, (self.hidden_dim,)) * self.ln_weight + self.ln_bias
-        hid = torch.relu(hid)
-        # sum_d hid_d @ w2_d as one matmul over the concatenated components
-        return hid.reshape(hid.shape[0], -1) @ self.w2.reshape(-1, self.hidden_dim) + self.b2.sum(0)
+        """x [E, D] -> sum over components of the per-component MLPs, [E, h].
+
+        One component at a time so that every operand is a contiguous [E, F] matrix: the first
+        Linear is split into its cos, sin and raw-value columns (no concatenated features).
+        """
+        nf = self.freqs.weight.shape[1]
+        out = None
+        for d in range(self.input_dim):
+            xd = x[:, d:d + 1]  # [E, 1]
+            angle = xd * (2 * math.pi * self.freqs.weight[d])  # [E, F]
+            w1 = self.w1[d]  # [2F+1, h]
+            hid = torch.addmm(self.b1[d], angle.cos(), w1[:nf])
+            hid = hid.addmm_(angle.sin(), w1[nf:2 * nf]).addmm_(xd, w1[2 * nf:])
+            hid = F.layer_norm(hid, (self.hidden_dim,), self.ln_weight[d], self.ln_bias[d]).relu()
+            out = torch.addmm(self.b2.sum(0), hid, self.w2[d]) if out is None else out.addmm_(hid, self.w2[d])
+        assert out is not None
+        return out
 
 
 def init_weights(module: nn.Module) -> None:

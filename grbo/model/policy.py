@@ -23,7 +23,8 @@ from torch import Tensor, nn
 
 from grbo.constants import NUM_HISTORY_SLOTS, NUM_TOKEN_SLOTS
 from grbo.errors import ConfigError
-from grbo.model.attention import GatedAttention, gather_rows, masked_fill_rows, radius_neighbors, relative_pose_features
+from grbo.model.attention import (GatedAttention, gather_rows, masked_fill_rows, radius_neighbors,
+                                  normalize_rel, relative_pose_features)
 from grbo.model.config import ModelConfig
 from grbo.model.embed import FourierEmbedding, MLPEmbedding, MLPLayer, init_weights
 from grbo.model.inputs import PolicyInputs
@@ -31,6 +32,7 @@ from grbo.model.inputs import PolicyInputs
 NUM_POINT_TYPES, NUM_POLYGON_CLASSES, NUM_LIGHT_CLASSES = 10, 4, 5
 NUM_AGENT_KINDS = 4  # AgentKind incl. OTHER
 NUM_VOCAB_TYPES = 3
+_COMPACT_BELOW = 0.5  # embed only the real edges when fewer than this share of slots are real
 
 
 @dataclass
@@ -124,8 +126,8 @@ class SmartPolicy(nn.Module):
                                      query_valid=valid, key_valid=valid, exclude_self=True)
         pose = torch.cat([xy, heading.unsqueeze(-1)], -1)
         src = gather_rows(pose, idx)  # [B, S, n, 3]
-        rel = self.map_rel_emb(relative_pose_features(src[..., :2], src[..., 2], xy.unsqueeze(2),
-                                                      heading.unsqueeze(2)))
+        feat = relative_pose_features(src[..., :2], src[..., 2], xy.unsqueeze(2), heading.unsqueeze(2))
+        rel = self._edge_embedding(self.map_rel_emb, feat, mask)
         for layer in self.map_layers:
             k, v = layer.project_source(x)
             x = layer(x, gather_rows(k, idx), gather_rows(v, idx), rel, mask)
@@ -166,22 +168,22 @@ class SmartPolicy(nn.Module):
         The map is encoded once per scene (or taken from ``map_enc``) and shared by its G rows.
         """
         map_enc = map_enc if map_enc is not None else self.encode_map(inp)
-        g = group_size
-        rep = (lambda t: t.repeat_interleave(g, 0)) if g > 1 else (lambda t: t)
-        n, a = inp.num_scenes * g, inp.num_agents
+        n, a = inp.num_scenes, inp.num_agents
         inner, dev = self.cfg.inner_dim, inp.pose.device
         layers = self.cfg.num_agent_layers
         cache = DecodeCache(
-            map_enc=map_enc, group_size=g, table=self.token_table(), ttype=rep(inp.ttype),
-            agent_cat=rep(self._agent_cat(inp)), goal=rep(inp.goal), goal_valid=rep(inp.goal_valid),
+            map_enc=map_enc, group_size=1, table=self.token_table(), ttype=inp.ttype,
+            agent_cat=self._agent_cat(inp), goal=inp.goal, goal_valid=inp.goal_valid,
             pose=inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, 3),
             keep=torch.zeros(n, a, NUM_TOKEN_SLOTS, dtype=torch.bool, device=dev),
             k_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)],
             v_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)])
-        logits = None
+        # the history is the same for all G rollouts of a scene: decode it once, then copy
+        logits = inp.pose.new_zeros(0)
         for s in range(NUM_HISTORY_SLOTS):
-            logits = self.step(cache, rep(inp.token[:, :, s]), rep(inp.pose[:, :, s]), rep(inp.valid[:, :, s]))
-        assert logits is not None
+            logits = self.step(cache, inp.token[:, :, s], inp.pose[:, :, s], inp.valid[:, :, s])
+        if group_size > 1:
+            logits, cache = logits.repeat_interleave(group_size, 0), _expand_cache(cache, group_size)
         return logits, cache
 
     def step(self, cache: DecodeCache, token: Tensor, pose: Tensor, valid: Tensor) -> Tensor:
@@ -239,7 +241,7 @@ class SmartPolicy(nn.Module):
 
         pose_dst [R, A, T, 3], keep_dst [R, A, T], pose_all / keep_all over all slots [R, A, T', ...],
         slots [T] absolute slot index of each dst. -> (src [T, span], mask [R, A, T, span],
-        rel [R, A, T, span, h])."""
+        feat [R, A, T, span, 4] edge features)."""
         offs = torch.arange(1, self.cfg.span_slots + 1, device=slots.device)
         src = slots.unsqueeze(1) - offs  # [T, span]
         ok = src >= 0
@@ -248,7 +250,16 @@ class SmartPolicy(nn.Module):
         ps = pose_all[:, :, src]  # [R, A, T, span, 3]
         feat = relative_pose_features(ps[..., :2], ps[..., 2], pose_dst[..., None, :2], pose_dst[..., None, 2])
         gap = (-offs).to(feat.dtype).expand(feat.shape[:-1]).unsqueeze(-1)
-        return src, mask, self.t_rel_emb(torch.cat([feat, gap], -1))
+        return src, mask, torch.cat([feat, gap], -1)
+
+    @staticmethod
+    def _edge_embedding(emb: FourierEmbedding, feat: Tensor, mask: Tensor) -> Tensor:
+        """Normalised relative embedding of edges: feat [..., n, D], mask [..., n] -> [..., n, h].
+        Where most neighbour slots are padding, only the real edges are embedded (zeros elsewhere)."""
+        if mask.numel() and float(mask.float().mean()) < _COMPACT_BELOW:
+            rel = normalize_rel(emb(feat[mask]))
+            return rel.new_zeros(*mask.shape, rel.shape[-1]).index_put((mask,), rel)
+        return normalize_rel(emb(feat))
 
     def _decode(self, x: Tensor, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor],
                 temporal_kv: Any, map_enc: MapEncoding, group_size: int) -> Tensor:
@@ -263,17 +274,18 @@ class SmartPolicy(nn.Module):
         m_idx, m_mask = radius_neighbors(q_pose[..., :2], map_enc.pose[..., :2], c.pl2a_radius,
                                          c.pl2a_max_neighbors, query_valid=q_valid, key_valid=map_enc.valid)
         src = gather_rows(map_enc.pose, m_idx)
-        m_rel = self.pl2a_rel_emb(relative_pose_features(src[..., :2], src[..., 2], q_pose[..., None, :2],
-                                                         q_pose[..., None, 2]))
+        m_feat = relative_pose_features(src[..., :2], src[..., 2], q_pose[..., None, :2], q_pose[..., None, 2])
         # agent <-> agent at the same slot and rollout row
         a_pose = pose.transpose(1, 2).reshape(r * t, a, 3)
         a_valid = valid.transpose(1, 2).reshape(r * t, a)
         a_idx, a_mask = radius_neighbors(a_pose[..., :2], a_pose[..., :2], c.a2a_radius, c.a2a_max_neighbors,
                                          query_valid=a_valid, key_valid=a_valid, exclude_self=True)
         src = gather_rows(a_pose, a_idx)
-        a_rel = self.a2a_rel_emb(relative_pose_features(src[..., :2], src[..., 2], a_pose[..., None, :2],
-                                                        a_pose[..., None, 2]))
-        t_src, t_mask, t_rel = t_edges
+        a_feat = relative_pose_features(src[..., :2], src[..., 2], a_pose[..., None, :2], a_pose[..., None, 2])
+        t_src, t_mask, t_feat = t_edges
+        t_rel = self._edge_embedding(self.t_rel_emb, t_feat, t_mask)
+        m_rel = self._edge_embedding(self.pl2a_rel_emb, m_feat, m_mask)
+        a_rel = self._edge_embedding(self.a2a_rel_emb, a_feat, a_mask)
         for i in range(c.num_agent_layers):
             k, v = temporal_kv(i, x, t_src)
             x = self.t_layers[i](x, k, v, t_rel, t_mask)
@@ -293,6 +305,16 @@ class SmartPolicy(nn.Module):
             rel = relative_pose_features(goal, pose[..., 2], pose[..., :2], pose[..., 2])[..., :2]
             x = x + masked_fill_rows(self.goal_emb(rel), goal_valid.expand(rel.shape[:-1]))
         return self.head(x)
+
+
+def _expand_cache(cache: DecodeCache, g: int) -> DecodeCache:
+    """The cache of B rows as B*G rows (each row g times in a row); the map stays per scene."""
+    rep = lambda t: t.repeat_interleave(g, 0)  # noqa: E731
+    return DecodeCache(
+        map_enc=cache.map_enc, group_size=cache.group_size * g, table=cache.table, ttype=rep(cache.ttype),
+        agent_cat=rep(cache.agent_cat), goal=rep(cache.goal), goal_valid=rep(cache.goal_valid),
+        pose=rep(cache.pose), keep=rep(cache.keep), k_t=[rep(k) for k in cache.k_t],
+        v_t=[rep(v) for v in cache.v_t], t=cache.t)
 
 
 def _prev_pose(pose: Tensor) -> Tensor:

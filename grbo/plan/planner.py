@@ -114,7 +114,8 @@ def scene_at(world: Scenario, c: int) -> Scenario:
     """Re-time a B = 1 world so that index 10 is absolute index ``c`` (10 <= c <= 90).
 
     ``world`` holds the executed states up to ``c`` and logged ones after; new index i is
-    absolute index ``c - 10 + i``; indices past 90 become invalid (zeros).
+    absolute index ``c - 10 + i``; indices past 90 become invalid (zeros). Signal states shift
+    the same way; the map and everything else are unchanged.
     """
     if not CURRENT_INDEX <= c < NUM_STEPS:
         raise DataError(f"scene_at: c={c} outside {CURRENT_INDEX}..{NUM_STEPS - 1}")
@@ -131,8 +132,10 @@ def scene_at(world: Scenario, c: int) -> Scenario:
 
     agents = dataclasses.replace(a, xyz=shift(a.xyz), heading=shift(a.heading), velocity=shift(a.velocity),
                                  valid=valid)
+    sig = world.signals  # signal states move with the clock too (the model reads index 10)
+    signals = dataclasses.replace(sig, state=sig.state[:, :, take], valid=sig.valid[:, :, take] & inside)
     extras = {**world.extras, "time_offset": c - CURRENT_INDEX}
-    return dataclasses.replace(world, agents=agents, extras=extras)
+    return dataclasses.replace(world, agents=agents, signals=signals, extras=extras)
 
 
 def _initial_world(scn: Scenario, others: Others) -> tuple[Scenario, int]:

@@ -4,11 +4,14 @@ straight or turns right (method.md, section 5).
 Classification uses the SDC's logged future (indices 10..90) as its route:
 - manoeuvre from the heading change over the route (unwrapped, radians; negative = right turn,
   since the scene frame is x-east / y-north, counter-clockwise positive);
-- junction: somewhere along the route a lane centerline point lies within ``lane_radius`` metres
-  whose direction differs from the route direction by more than ``cross_angle`` (a crossing or
-  merging lane);
+- junction: the route passes a crossing lane (a lane centerline point within ``lane_radius``
+  metres whose direction differs from the route's by more than ``cross_angle``), a fork or
+  merge (two or more distinct lanes aligned with the route for at least ``fork_samples``
+  consecutive route samples, or three at once), or a lane whose map links fork or merge
+  (a successor link shared by two or more lanes);
 - protection: a lane that the route follows (near and aligned) is controlled by a traffic signal
-  with a known state at some step. Unprotected = at a junction and no signal on the route.
+  with a known state at some step (or, for generated scenes, ``extras["control"] == "signal"``).
+  Unprotected = at a junction and no signal on the route.
 Scene lists are JSON: ``{"straight": [ids], "right_turn": [ids], "scenes": {id: info}}``.
 """
 
@@ -23,7 +26,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from grbo.constants import CURRENT_INDEX, MapKind, SignalState
+from grbo.constants import CURRENT_INDEX, LinkKind, MapKind, SignalState
 from grbo.data.scenario import Scenario
 from grbo.errors import DataError
 from grbo.fsutil import atomic_write_json
@@ -42,6 +45,7 @@ class SceneClassConfig:
     lane_radius: float = 1.5  # lane points this close to a route point count
     cross_angle_deg: float = 30.0  # lane direction vs route direction for a crossing lane
     sample_m: float = 1.0  # route resampling step
+    fork_samples: int = 4  # consecutive samples with >= 2 aligned lanes that make a fork/merge
 
 
 @dataclass(frozen=True)
@@ -114,7 +118,8 @@ def _junction_and_signal(scn: Scenario, b: int, xy: Tensor, cfg: SceneClassConfi
     if len(pts) < 2:
         return False, False
     rdir = torch.diff(pts, dim=0)
-    rdir = torch.cat([rdir, rdir[-1:]]) / torch.linalg.norm(torch.cat([rdir, rdir[-1:]]), dim=-1, keepdim=True).clamp_min(1e-9)
+    rdir = torch.cat([rdir, rdir[-1:]])
+    rdir = rdir / torch.linalg.norm(rdir, dim=-1, keepdim=True).clamp_min(1e-9)
     mp = scn.map
     owner = mp.point_polyline[b]
     lane_pt = mp.point_valid[b] & (owner >= 0)
@@ -124,14 +129,45 @@ def _junction_and_signal(scn: Scenario, b: int, xy: Tensor, cfg: SceneClassConfi
         return False, False
     near = torch.cdist(pts, lxy) <= cfg.lane_radius  # [R', L]
     cos = (rdir @ ldir.T).clamp(-1, 1)  # [R', L]
-    cross = near & (cos < math.cos(math.radians(cfg.cross_angle_deg)))
-    aligned = near & (cos >= math.cos(math.radians(cfg.cross_angle_deg)))
+    limit = math.cos(math.radians(cfg.cross_angle_deg))
+    cross, aligned = near & (cos < limit), near & (cos >= limit)
     route_lanes = torch.unique(lown[aligned.any(0)])
+    junction = bool(cross.any()) or _forks(aligned, lown, cfg.fork_samples) or _linked_fork(scn, b, route_lanes)
     sig = scn.signals
     known = (sig.valid[b] & (sig.state[b] != int(SignalState.UNKNOWN))).any(-1) & sig.mask[b]  # [L]
     signal_lanes = sig.lane[b][known]
     signalized = bool(torch.isin(route_lanes, signal_lanes).any()) if len(signal_lanes) else False
-    return bool(cross.any()), signalized
+    # generated scenes name their junction control (grbo.data.synth); a signalized junction
+    # controls every approach, including the SDC's
+    signalized |= scn.extras.get("control") == "signal"
+    return junction, signalized
+
+
+def _forks(aligned: Tensor, owner: Tensor, run: int) -> bool:
+    """Aligned lanes per route sample: >= 3 somewhere, or >= 2 for ``run`` consecutive samples."""
+    num_lanes = int(owner.max()) + 1
+    hit = torch.zeros(aligned.shape[0], num_lanes, dtype=torch.bool, device=aligned.device)
+    rows, cols = aligned.nonzero(as_tuple=True)
+    hit[rows, owner[cols]] = True
+    count = hit.sum(-1)  # [R']
+    if bool((count >= 3).any()):
+        return True
+    two = (count >= 2).long()
+    if len(two) < run:
+        return False
+    return bool((torch.nn.functional.conv1d(two[None, None].float(), torch.ones(1, 1, run)) >= run).any())
+
+
+def _linked_fork(scn: Scenario, b: int, lanes: Tensor) -> bool:
+    """A route lane with two or more successors or predecessors in the map links."""
+    links, ok = scn.map.links[b], scn.map.link_valid[b] & (scn.map.links[b, :, 2] == int(LinkKind.SUCCESSOR))
+    if not bool(ok.any()) or len(lanes) == 0:
+        return False
+    src, dst = links[ok, 0], links[ok, 1]
+    n = int(max(int(src.max()), int(dst.max()), int(lanes.max()))) + 1
+    succ = torch.bincount(src, minlength=n)
+    pred = torch.bincount(dst, minlength=n)
+    return bool(((succ[lanes] >= 2) | (pred[lanes] >= 2)).any())
 
 
 def select_scenes(scenes: Iterable[Scenario], *, types: tuple[str, ...] = ("straight", "right_turn"),

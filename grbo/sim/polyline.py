@@ -72,23 +72,33 @@ def _nearest_block(query: Tensor, bq: Tensor, index: ChunkIndex, dist_fn: DistFn
     c = index.centre.shape[0]
     q = (bq.double() - index.origin.to(dev)).float()
     lb = (torch.cdist(q, index.centre.to(dev)) - index.radius.to(dev)).clamp(min=0)  # [Q, C]
-    best = torch.zeros(q.shape[0], dtype=torch.long, device=dev)
-    todo = torch.arange(q.shape[0], device=dev)
-    while todo.numel() > 0:
-        kk = min(k, c)
-        vals, chunks = torch.topk(lb[todo], min(kk + 1, c), dim=1, largest=False)
-        cand = chunks[:, :kk].sort(1).values  # ascending chunk order keeps first-index tie breaking
-        seg = (cand[:, :, None] * CHUNK + torch.arange(CHUNK, device=dev)).reshape(todo.numel(), -1)
-        seg = seg.clamp(max=index.num_segments - 1)  # padding slots repeat the last segment
-        dist = dist_fn(query[todo], seg)
-        arg = dist.argmin(1)  # first minimum
-        best[todo] = seg.gather(1, arg[:, None])[:, 0]
-        if kk >= c:
-            break
-        # Accepted when no chunk outside the candidates can hold anything as close.
-        bad = ~(dist.gather(1, arg[:, None])[:, 0] + _EPS < vals[:, kk])
-        todo, k = todo[bad], k * 4
+    kk = min(k, c)
+    vals, chunks = torch.topk(lb, min(kk + 1, c), dim=1, largest=False)
+    best, best_val = _search(query, chunks[:, :kk], index, dist_fn)
+    if c <= kk:
+        return best
+    # Rows whose answer could still be beaten: search every chunk whose bound is below it.
+    todo = (~(best_val + _EPS < vals[:, kk])).nonzero()[:, 0]
+    if todo.numel() == 0:
+        return best
+    need = (lb[todo] <= best_val[todo, None] + _EPS).sum(1)
+    bucket = torch.ceil(torch.log2(need.clamp(min=1).float())).long()
+    for b in bucket.unique().tolist():
+        rows = todo[bucket == b]
+        width = min(c, 2 ** b)
+        _, ch = torch.topk(lb[rows], width, dim=1, largest=False)
+        best[rows] = _search(query[rows], ch, index, dist_fn)[0]
     return best
+
+
+def _search(query: Tensor, chunks: Tensor, index: ChunkIndex, dist_fn: DistFn) -> tuple[Tensor, Tensor]:
+    """Exact argmin over the segments of the given chunks [Q, K] -> (segment [Q], distance [Q])."""
+    cand = chunks.sort(1).values  # ascending chunk order keeps first-index tie breaking
+    seg = (cand[:, :, None] * CHUNK + torch.arange(CHUNK, device=query.device)).reshape(cand.shape[0], -1)
+    seg = seg.clamp(max=index.num_segments - 1)  # padding slots repeat the last segment
+    dist = dist_fn(query, seg)
+    arg = dist.argmin(1)  # first minimum
+    return seg.gather(1, arg[:, None])[:, 0], dist.gather(1, arg[:, None])[:, 0]
 
 
 def _brute(query: Tensor, num_segments: int, dist_fn: DistFn, block: int = 256) -> Tensor:

@@ -127,20 +127,29 @@ def nearest_lane_id(xy: Tensor, tl: TrafficLightMap) -> Tensor:
 
 def red_light_violations(xy: Tensor, valid: Tensor, tl: TrafficLightMap, from_step: int = 1) -> Tensor:
     """Per-step red-light violations. xy [..., T, 2], valid [..., T] on the signals' time grid
-    -> [..., T] bool (False before ``from_step``, whose previous step is still used)."""
+    -> [..., T] bool (False before ``from_step``, whose previous step is still used).
+
+    The crossing and red-state tests are cheap, so the nearest-lane search runs only for the
+    (object, step) pairs that cross a red stop line; the result equals testing every pair.
+    """
     dev = xy.device
     out = torch.zeros(valid.shape, dtype=torch.bool, device=dev)
     if tl.index is None or tl.signal_lane_id.numel() == 0:
         return out
     steps = slice(from_step, xy.shape[-2])
-    lane = nearest_lane_id(xy[..., steps, :], tl)  # [..., T']
-    match = lane[..., None] == tl.signal_lane_id.to(dev)  # [..., T', L]
     start, direction = tl.stop_start.to(dev), tl.stop_dir.to(dev)
     rel = _divide_no_nan(((xy[..., None, :] - start) * direction).sum(-1),
                          (direction * direction).sum(-1))  # [..., T, L]
     stop_t = tl.stop_t.to(dev)
     behind, ahead = rel < stop_t, rel > stop_t
     crossed = behind[..., from_step - 1:-1, :] & ahead[..., from_step:, :]
-    hit = valid[..., steps, None] & match & tl.red.to(dev)[steps] & crossed
-    out[..., steps] = hit.any(-1)
+    cand = valid[..., steps, None] & tl.red.to(dev)[steps] & crossed  # [..., T', L]
+    where = cand.any(-1).nonzero(as_tuple=True)
+    if where[0].numel() == 0:
+        return out
+    lane = nearest_lane_id(xy[..., steps, :][where], tl)  # [K]
+    match = lane[:, None] == tl.signal_lane_id.to(dev)  # [K, L]
+    sub = out[..., steps].clone()
+    sub[where] = (cand[where] & match).any(-1)
+    out[..., steps] = sub
     return out

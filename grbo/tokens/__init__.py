@@ -6,13 +6,23 @@
 - ``segment_map`` / ``MapTokens`` (``map_tokens.py``): 5 m map polyline segments.
 """
 
+from grbo.tokens.build import BuildConfig, build_vocab
+from grbo.tokens.map_tokens import MapTokens, segment_map
 from grbo.tokens.match import (
-    AgentTokens, PreparedTracks, best_token, clean_heading, detokenize, end_poses, prepare_tracks, tokenize,
+    AgentTokens,
+    PreparedTracks,
+    best_token,
+    clean_heading,
+    detokenize,
+    end_poses,
+    prepare_tracks,
+    tokenize,
     tokenize_tracks,
 )
 from grbo.tokens.vocab import MotionVocab, token_type
 
 __all__ = [
-    "AgentTokens", "MotionVocab", "PreparedTracks", "best_token", "clean_heading", "detokenize", "end_poses",
-    "prepare_tracks", "token_type", "tokenize", "tokenize_tracks",
+    "AgentTokens", "BuildConfig", "MapTokens", "MotionVocab", "PreparedTracks", "best_token", "build_vocab",
+    "clean_heading", "detokenize", "end_poses", "prepare_tracks", "segment_map", "token_type", "tokenize",
+    "tokenize_tracks",
 ]

@@ -9,12 +9,15 @@ at most ``max_samples`` per type are kept (a seeded random subset).
 k-disk, per type: the first centre is the stationary (all-zero) sample; later centres are drawn
 uniformly among the samples not yet covered. A disk holds every uncovered sample whose final
 canonical box lies within ``tol`` metres mean corner distance of the centre's final box; the token is
-the mean trajectory of the disk (circular mean for heading), and the disk leaves the pool.
+the mean trajectory of the disk (circular mean for heading), and the disk leaves the pool. Token 0
+is kept exactly stationary (not its disk mean), so that a parked agent can stay exactly still.
 
-If the pool runs out before ``size`` tokens (small data, rare types), the rest are filled according
-to ``fill``: ``"kinematic"`` (default) continues the k-disk over synthetic constant-acceleration,
+The data gives at most ``(1 - reserve) * size`` tokens (``reserve`` = 1/4 by default). The rest, and
+everything left when the pool runs out first (small data, rare types), is filled according to
+``fill``: ``"kinematic"`` (default) continues the k-disk over synthetic constant-acceleration,
 constant-yaw-rate windows of the type's plausible range, skipping any within ``tol`` of a token
-already made, so the vocabulary also covers states the data never showed; ``"repeat"`` pads with
+already made, so the vocabulary also covers states the data never showed (faster, reversing, sharper
+turns: states a policy may visit in closed loop); ``"repeat"`` (needs ``reserve=0``) pads with
 copies of the stationary token (never chosen by matching, since ties go to the lowest id). The
 vocabulary's ``meta`` records how many tokens came from data (``num_data_tokens``) and from the
 kinematic fill (``num_fill_tokens``) per type.
@@ -29,7 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from grbo.constants import NUM_TOKEN_TYPES, STEPS_PER_TOKEN, AgentKind
+from grbo.constants import NUM_TOKEN_TYPES, STEPS_PER_TOKEN
 from grbo.data.scenario import Scenario
 from grbo.errors import ConfigError
 from grbo.geometry import to_local, wrap_angle
@@ -50,6 +53,7 @@ class BuildConfig:
     max_samples: int = 204_800  # per type, after de-duplication
     dedup: float = 0.01  # grid (m, rad) on which two windows count as duplicates; 0 disables
     fill: str = "kinematic"  # what to do when the pool runs out: "kinematic" or "repeat"
+    reserve: float = 0.25  # share of K kept for kinematic tokens even if the data could fill it all
     fill_pool: int = 100_000  # synthetic windows drawn per type for the kinematic fill
     seed: int = 2
     flip_threshold: float = FLIP_THRESHOLD
@@ -61,6 +65,8 @@ class BuildConfig:
             raise ConfigError(f"tol={self.tol}: need 3 positive values (vehicle, pedestrian, cyclist)")
         if self.fill not in FILL_MODES:
             raise ConfigError(f"fill={self.fill!r}: expected one of {FILL_MODES}")
+        if not 0.0 <= self.reserve < 1.0 or (self.reserve > 0 and self.fill != "kinematic"):
+            raise ConfigError(f"reserve={self.reserve}: need 0 <= reserve < 1, and fill='kinematic' if > 0")
         if self.min_valid_steps < 2 or self.max_samples < 1:
             raise ConfigError(f"min_valid_steps={self.min_valid_steps}, max_samples={self.max_samples}: "
                               f"need >= 2 and >= 1")
@@ -75,8 +81,9 @@ def scene_windows(scn: Scenario, min_valid_steps: int = 30,
     tracks = prepare_tracks(scn, interpolate=True, flip_threshold=flip_threshold, extrapolate=False)
     ag = scn.agents
     keep = ag.mask & ((ag.valid & ag.mask.unsqueeze(-1)).sum(-1) >= min_valid_steps)  # [B, A]
-    starts = torch.arange(0, tracks.valid.shape[-1] - STEPS_PER_TOKEN, STEPS_PER_TOKEN)  # 0 .. 85
-    win = starts.unsqueeze(-1) + torch.arange(NUM_TOKEN_POINTS)  # [W, 6]
+    dev = tracks.xy.device
+    starts = torch.arange(0, tracks.valid.shape[-1] - STEPS_PER_TOKEN, STEPS_PER_TOKEN, device=dev)  # 0 .. 85
+    win = starts.unsqueeze(-1) + torch.arange(NUM_TOKEN_POINTS, device=dev)  # [W, 6]
     xy, heading = tracks.xy[:, :, win], tracks.heading[:, :, win]  # [B, A, W, 6, (2)]
     ok = keep.unsqueeze(-1) & tracks.valid[:, :, starts] & tracks.valid[:, :, starts + STEPS_PER_TOKEN]
     xy_local = to_local(xy, xy[..., :1, :], heading[..., :1])
@@ -102,11 +109,12 @@ def kinematic_windows(ttype: int, n: int, rng: np.random.Generator) -> np.ndarra
     v_lo, v_hi, a_max, w_max, lat_max, slip_max = {
         0: (-6.0, 32.0, 8.0, 1.2, 9.0, 0.05), 1: (0.0, 4.5, 3.0, 3.0, 6.0, np.pi),
         2: (-1.0, 16.0, 4.0, 1.5, 6.0, 0.15)}[ttype]
+    # Speed uniform; accel, yaw rate and slip peaked at zero (most motion is near-straight and steady).
     v0 = rng.uniform(v_lo, v_hi, n)
-    accel = rng.uniform(-a_max, a_max, n)
+    accel = np.clip(rng.normal(0.0, a_max / 3, n), -a_max, a_max)
     w_lim = np.minimum(w_max, lat_max / np.maximum(np.abs(v0), 0.5))
-    yaw_rate = rng.uniform(-1.0, 1.0, n) * w_lim
-    slip = rng.uniform(-slip_max, slip_max, n)
+    yaw_rate = np.clip(rng.normal(0.0, 0.4, n), -1.0, 1.0) * w_lim
+    slip = np.clip(rng.normal(0.0, slip_max / 2, n), -slip_max, slip_max)
     sub = 4  # midpoint-rule sub-steps per 0.1 s (error well below a millimetre)
     dt = np.float32(0.1 / sub)
     t_mid = ((np.arange(STEPS_PER_TOKEN * sub, dtype=np.float32) + 0.5) * dt)[None]
@@ -116,7 +124,8 @@ def kinematic_windows(ttype: int, n: int, rng: np.random.Generator) -> np.ndarra
     speed = np.where(v0 >= 0, np.maximum(speed, 0.0), np.minimum(speed, 0.0))  # no reversal
     course = yaw_rate * t_mid + slip
     step = speed * dt
-    xy = np.stack([np.cumsum(np.cos(course) * step, 1), np.cumsum(np.sin(course) * step, 1)], -1)[:, sub - 1::sub]
+    xy = np.stack([np.cumsum(np.cos(course) * step, 1), np.cumsum(np.sin(course) * step, 1)], -1)
+    xy = xy[:, sub - 1::sub]
     heading = yaw_rate * (np.arange(1, STEPS_PER_TOKEN + 1, dtype=np.float32) * 0.1)[None]
     out = np.zeros((n, NUM_TOKEN_POINTS, 3), np.float32)
     out[:, 1:, :2] = xy
@@ -185,7 +194,9 @@ def kdisk(samples: np.ndarray, k: int, tol: float, box: tuple[float, float], rng
         if ptr == len(order):
             break
         c = order[ptr]
-        tokens.append(pool.take(pool.disk(pool.corners[c])))
+        mean = pool.take(pool.disk(pool.corners[c]))
+        # the stationary token stays exactly zero (a parked agent stays put), the others are disk means
+        tokens.append(np.zeros_like(mean) if stationary_first and not tokens else mean)
     return np.stack(tokens) if tokens else np.zeros((0, NUM_TOKEN_POINTS, 3), np.float32)
 
 
@@ -220,7 +231,7 @@ def build_from_windows(windows: list[np.ndarray], cfg: BuildConfig = BuildConfig
         if len(w) > cfg.max_samples:
             w = w[np.sort(rng.choice(len(w), cfg.max_samples, replace=False))]
         n_samples.append(len(w))
-        tokens = kdisk(w, cfg.size, cfg.tol[t], tuple(box[t]), rng)
+        tokens = kdisk(w, cfg.size - int(round(cfg.reserve * cfg.size)), cfg.tol[t], tuple(box[t]), rng)
         n_data.append(len(tokens))
         if len(tokens) < cfg.size and cfg.fill == "kinematic":
             extra = kdisk(kinematic_windows(t, cfg.fill_pool, rng), cfg.size - len(tokens), cfg.tol[t],

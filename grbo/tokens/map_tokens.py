@@ -130,8 +130,9 @@ def _features(scn: Scenario, b: int) -> tuple[Tensor, Tensor]:
     last = torch.ones_like(i, dtype=torch.bool)
     last[:-1] = i[1:] != i[:-1]
     x, i = x[~last], i[~last]
-    counts = torch.bincount(i, minlength=mp.kind.shape[1]) if len(i) else torch.zeros(0, dtype=torch.long)
-    keep = counts[i] > 2 if len(i) else torch.zeros(0, dtype=torch.bool, device=x.device)
+    if len(i) == 0:
+        return x, i
+    keep = torch.bincount(i, minlength=mp.kind.shape[1])[i] > 2
     return x[keep], i[keep]
 
 

@@ -66,7 +66,8 @@ class PreparedTracks:
 
 # ---- track preparation -----------------------------------------------------------------------
 
-def fill_gaps(xy: Tensor, heading: Tensor, velocity: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def fill_gaps(xy: Tensor, heading: Tensor, velocity: Tensor,
+              valid: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Linear interpolation inside each track's valid span (reference 1.1), so spans are contiguous.
 
     xy [..., T, 2], heading [..., T] (interpolated along the shorter arc), velocity [..., T, 2],
@@ -217,5 +218,6 @@ def tokenize(scn: Scenario, vocab: MotionVocab | None = None, *, interpolate: bo
     ``vocab`` defaults to the shipped vocabulary. Padded agents get valid=False everywhere.
     """
     vocab = MotionVocab.default(scn.device) if vocab is None else vocab
-    tracks = prepare_tracks(scn, interpolate=interpolate, flip_threshold=flip_threshold, extrapolate=extrapolate)
+    tracks = prepare_tracks(scn, interpolate=interpolate, flip_threshold=flip_threshold,
+                            extrapolate=extrapolate)
     return tokenize_tracks(tracks, token_type(scn.agents.kind), vocab)

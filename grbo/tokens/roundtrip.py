@@ -91,13 +91,14 @@ def roundtrip(scenes: Iterable[Scenario], vocab: MotionVocab, agents: str = "sim
 
 def format_table(result: dict) -> str:
     """Markdown table of a ``roundtrip`` result."""
-    lines = ["| type | agents | tokens | distinct | end pos mean / p95 / max (m) | end heading mean / p95 (rad) "
-             "| 10 Hz pos mean / p95 (m) | 10 Hz heading mean / p95 (rad) |",
+    lines = ["| type | agents | tokens | distinct | end pos mean / p95 / max (m) "
+             "| end heading mean / p95 (rad) | 10 Hz pos mean / p95 (m) | 10 Hz heading mean / p95 (rad) |",
              "|---|--:|--:|--:|---|---|---|---|"]
     for name in TYPE_NAMES:
         r = result[name]
         ep, eh, hp, hh = r["end_pos_m"], r["end_heading_rad"], r["hz_pos_m"], r["hz_heading_rad"]
-        lines.append(f"| {name} | {r['agents']} | {r['tokens']} | {r['distinct_tokens']} | {ep['mean']:.4f} / "
-                     f"{ep['p95']:.4f} / {ep['max']:.3f} | {eh['mean']:.4f} / {eh['p95']:.4f} | "
+        lines.append(f"| {name} | {r['agents']} | {r['tokens']} | {r['distinct_tokens']} | "
+                     f"{ep['mean']:.4f} / {ep['p95']:.4f} / {ep['max']:.3f} | "
+                     f"{eh['mean']:.4f} / {eh['p95']:.4f} | "
                      f"{hp['mean']:.4f} / {hp['p95']:.4f} | {hh['mean']:.4f} / {hh['p95']:.4f} |")
     return "\n".join(lines)

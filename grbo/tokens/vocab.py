@@ -34,13 +34,15 @@ NUM_TOKEN_POINTS = STEPS_PER_TOKEN + 1  # 6 poses per token, 0 .. 0.5 s
 
 def canonical_box(device: torch.device | str | None = None) -> Tensor:
     """[3, 2] float32: canonical (length, width) in metres per vocabulary row."""
-    return torch.tensor([CANONICAL_BOX[i] for i in range(NUM_TOKEN_TYPES)], dtype=torch.float32, device=device)
+    sizes = [CANONICAL_BOX[i] for i in range(NUM_TOKEN_TYPES)]
+    return torch.tensor(sizes, dtype=torch.float32, device=device)
 
 
 def token_type(kind: Tensor) -> Tensor:
     """Vocabulary row of each agent. kind [...] int64 AgentKind -> [...] int64 in {0, 1, 2}."""
     kind = kind.long()
-    return torch.where((kind < 0) | (kind >= NUM_TOKEN_TYPES), torch.full_like(kind, int(AgentKind.VEHICLE)), kind)
+    outside = (kind < 0) | (kind >= NUM_TOKEN_TYPES)
+    return torch.where(outside, torch.full_like(kind, int(AgentKind.VEHICLE)), kind)
 
 
 def trajectory_contour(traj: Tensor, box: Tensor) -> Tensor:
@@ -106,7 +108,8 @@ class MotionVocab:
     def to(self, device: torch.device | str) -> MotionVocab:
         if self.traj.device == torch.device(device):
             return self
-        return replace(self, traj=self.traj.to(device), contour=self.contour.to(device), box=self.box.to(device))
+        return replace(self, traj=self.traj.to(device), contour=self.contour.to(device),
+                       box=self.box.to(device))
 
     # ---- files -----------------------------------------------------------------------------
     def save(self, path: str | Path) -> Path:
@@ -148,7 +151,8 @@ class MotionVocab:
 
     @staticmethod
     def default(device: torch.device | str = "cpu") -> MotionVocab:
-        """The vocabulary shipped with grbo (built from synthetic scenes, ``scripts/build_default_vocab.py``)."""
+        """The vocabulary shipped with grbo, built from synthetic scenes only
+        (``scripts/build_default_vocab.py``)."""
         return MotionVocab.load(DEFAULT_VOCAB_PATH, device)
 
     def describe(self) -> str:

@@ -51,9 +51,11 @@ class SynthSpec:
 
     num_scenes: int = 4
     seed: int = 0
+    density: float = 1.0  # multiplies the generator's traffic arrival rates (fewer agents below 1)
 
     def __post_init__(self) -> None:
         _require(self.num_scenes >= 1, f"num_scenes={self.num_scenes}: need >= 1")
+        _require(self.density > 0, f"density={self.density}: need > 0")
 
 
 @dataclass(frozen=True)
@@ -73,8 +75,8 @@ class DataConfig:
     train_max_num: int = 32  # at most this many loss agents per scene (role agents always stay)
 
     def __post_init__(self) -> None:
-        _require(bool(self.train) != (self.synthetic is not None),
-                 f"train={list(self.train)}, synthetic={self.synthetic}: give exactly one of them")
+        _require(not (self.train and self.synthetic is not None),
+                 f"train={list(self.train)}, synthetic={self.synthetic}: give only one of them")
         _require(self.batch_size >= 1, f"batch_size={self.batch_size}: need >= 1")
         _require(self.num_workers >= 0, f"num_workers={self.num_workers}: need >= 0")
         _require(self.max_av_distance > 0, f"max_av_distance={self.max_av_distance}: need > 0")
@@ -141,12 +143,14 @@ class PretrainConfig:
 
     vocab: str = "default"  # MotionVocab file (``grbo tokens build``); "default" = the shipped one
     model: ModelConfig = field(default_factory=lambda: ModelConfig.preset("nano"))
-    data: DataConfig = field(default_factory=lambda: DataConfig(synthetic=SynthSpec()))
+    data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
 
     def __post_init__(self) -> None:
         _require(bool(self.vocab), "vocab='': give a vocabulary file (grbo tokens build) or 'default'")
+        _require(bool(self.data.train) or self.data.synthetic is not None,
+                 "data: no training scenes; set data.train (TFRecord paths) or data.synthetic")
 
 
 # ---- generic loading ----------------------------------------------------------------------------
@@ -210,8 +214,12 @@ def apply_overrides(raw: Mapping[str, Any], overrides: Sequence[str]) -> dict[st
     return out
 
 
-def from_dict(cls: type[T], data: Any, *, where: str, prefix: str = "") -> T:
-    """Build dataclass ``cls`` from a raw mapping, rejecting unknown keys and wrong types."""
+def from_dict(cls: type[T], data: Any, *, where: str, prefix: str = "", base: Any = None) -> T:
+    """Build dataclass ``cls`` from a raw mapping, rejecting unknown keys and wrong types.
+
+    Keys not given keep ``base``'s values (default: the field defaults); a nested dataclass field
+    starts from its default instance, so a YAML section is a diff over it.
+    """
     if isinstance(data, cls):
         return data
     if not isinstance(data, Mapping):
@@ -219,7 +227,6 @@ def from_dict(cls: type[T], data: Any, *, where: str, prefix: str = "") -> T:
     data = dict(data)
     names = {f.name: f for f in dataclasses.fields(cls) if f.init}
     hints = typing.get_type_hints(cls)
-    base: Any = None
     if PRESET_KEY in data and PRESET_KEY not in names and hasattr(cls, "preset"):
         name = data.pop(PRESET_KEY)
         try:
@@ -229,7 +236,10 @@ def from_dict(cls: type[T], data: Any, *, where: str, prefix: str = "") -> T:
     unknown = sorted(set(data) - set(names))
     if unknown:
         raise ConfigError(f"{where}: unknown key {prefix}{unknown[0]} (known: {', '.join(sorted(names))})")
-    kwargs = {k: _coerce(hints[k], v, where=where, key=f"{prefix}{k}") for k, v in data.items()}
+    kwargs = {}
+    for k, v in data.items():
+        start = getattr(base, k) if base is not None else _field_default(names[k])
+        kwargs[k] = _coerce(hints[k], v, where=where, key=f"{prefix}{k}", base=start)
     try:
         return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ConfigError as e:
@@ -238,8 +248,16 @@ def from_dict(cls: type[T], data: Any, *, where: str, prefix: str = "") -> T:
         raise ConfigError(f"{where}: {prefix.rstrip('.') or cls.__name__}: {e}") from None
 
 
-def _coerce(tp: Any, value: Any, *, where: str, key: str) -> Any:
-    """Check/convert one raw value against a type annotation."""
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _coerce(tp: Any, value: Any, *, where: str, key: str, base: Any = None) -> Any:
+    """Check/convert one raw value against a type annotation (``base``: the value it replaces)."""
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     bad = ConfigError(f"{where}: {key}={value!r}: expected {_type_name(tp)}")
     if origin in (typing.Union, types.UnionType):
@@ -247,7 +265,7 @@ def _coerce(tp: Any, value: Any, *, where: str, key: str) -> Any:
             return None
         for a in (a for a in args if a is not type(None)):
             try:
-                return _coerce(a, value, where=where, key=key)
+                return _coerce(a, value, where=where, key=key, base=base)
             except ConfigError:
                 if len(args) == 2:
                     raise
@@ -257,10 +275,10 @@ def _coerce(tp: Any, value: Any, *, where: str, key: str) -> Any:
             raise ConfigError(f"{where}: {key}={value!r}: expected one of {list(args)}")
         return value
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, where=where, prefix=f"{key}.")
+        return from_dict(tp, value, where=where, prefix=f"{key}.", base=base if isinstance(base, tp) else None)
     if origin is tuple:
-        if isinstance(value, str) or not isinstance(value, Sequence):
-            value = [value] if isinstance(value, str) and args and args[0] is str else value
+        if isinstance(value, str) and args and args[0] is str:
+            value = [value]
         if not isinstance(value, Sequence) or isinstance(value, str):
             raise bad
         if len(args) == 2 and args[1] is Ellipsis:

@@ -52,7 +52,8 @@ def open_scenes(cfg: DataConfig, split: str = "train") -> Sequence[Scenario]:
     if split == "train" and cfg.synthetic is not None:
         from grbo.data.synth import generate
 
-        return list(generate(cfg.synthetic.num_scenes, cfg.synthetic.seed))
+        syn = cfg.synthetic
+        return list(generate(syn.num_scenes, syn.seed, density=syn.density))
     if not paths:
         return []
     if cfg.in_memory:

@@ -118,7 +118,10 @@ def run_pretrain(cfg: PretrainConfig, *, resume: bool | str | None = False,
         save_config(cfg, out / "config.yaml")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*does not have many workers.*")
-        warnings.filterwarnings("ignore", message=".*LightningModule.*no.*val.*")
+        warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
+        warnings.filterwarnings("ignore", message="Checkpoint directory .* exists and is not empty")
+        # our EpochBatchSampler resumes mid-epoch from global_step (data.py), Lightning cannot see that
+        warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch")
         trainer.fit(module, datamodule=data, ckpt_path=str(ckpt_path) if ckpt_path else None)
     last = out / "checkpoints" / LAST
     trainer.save_checkpoint(last)  # the exact end state (periodic saves may lag max_steps)
@@ -130,11 +133,17 @@ def run_pretrain(cfg: PretrainConfig, *, resume: bool | str | None = False,
 
 def export_policy(module: ImitationModule, cfg: PretrainConfig, path: Path, step: int) -> Path:
     """Write the grbo checkpoint (policy weights, model config, vocabulary) plus config.yaml beside it."""
-    from grbo.model.checkpoint import save_checkpoint
-
-    policy = module.policy.cpu() if hasattr(module.policy, "cpu") else module.policy
-    save_checkpoint(path, policy, module.vocab.to("cpu"),
-                    {"kind": "pretrain", "global_step": step, "config": to_dict(cfg)})
+    extra = {"kind": "pretrain", "global_step": step, "config": to_dict(cfg)}
+    policy, vocab = module.policy.cpu(), module.vocab.to("cpu")
+    try:
+        from grbo.model.checkpoint import save_checkpoint
+    except ImportError:  # grbo.model.checkpoint not installed yet: same content, plain torch file
+        warnings.warn("grbo.model.checkpoint is missing; policy.pt written in the fallback layout", stacklevel=2)
+        atomic_torch_save({"model_config": to_dict(cfg.model), "state_dict": policy.state_dict(),
+                           "vocab": {"traj": vocab.traj, "box": vocab.box, "meta": vocab.meta},
+                           "extra": extra}, path)
+    else:
+        save_checkpoint(path, policy, vocab, extra)
     save_config(cfg, path.with_suffix(".yaml"))
     return path
 

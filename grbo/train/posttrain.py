@@ -117,15 +117,22 @@ def _lr_lambda(cfg: PosttrainConfig, total_steps: int) -> Callable[[int], float]
 class _Run:
     """Everything one post-training run holds (kept small so tests can drive it)."""
 
-    def __init__(self, cfg: PosttrainConfig, init: str | Path, run_dir: Path, scenes: list | None,
+    def __init__(self, cfg: PosttrainConfig, init: Any, run_dir: Path, scenes: list | None,
                  resume: bool) -> None:
-        from grbo.model.checkpoint import load_policy
         from grbo.sim.rollout import RolloutEngine
 
         self.cfg, self.run_dir = cfg, run_dir
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
-        self.policy, self.vocab, self.init_meta = load_policy(str(init), self.device)
+        if isinstance(init, (str, Path)):
+            from grbo.model.checkpoint import load_policy
+
+            self.policy, self.vocab, self.init_meta = load_policy(str(init), self.device)
+            self.init_meta = {"path": str(init), **dict(self.init_meta or {})}
+        else:  # an in-memory (policy, vocab) pair, e.g. from a test or a pipeline
+            policy, vocab = init
+            self.policy, self.vocab, self.init_meta = copy.deepcopy(policy).to(self.device), vocab, {}
+        self.vocab = self.vocab.to(self.device)
         self.ref = copy.deepcopy(self.policy).eval().requires_grad_(False)
         scenes = load_training_scenes(cfg) if scenes is None else scenes
         ids = [s.scenario_id[0] for s in scenes]
@@ -298,11 +305,15 @@ def _clip_and_check(run: _Run) -> float:
     return norm
 
 
-def posttrain(cfg: PosttrainConfig, init: str | Path, out: str | Path, *, resume: bool = False,
+def posttrain(cfg: PosttrainConfig, init: str | Path | tuple, out: str | Path, *, resume: bool = False,
               scenes: list | None = None, on_iteration: Callable[[int, list[dict[str, float]]], None] | None = None,
               progress: bool = True) -> PosttrainResult:
     """Post-train the policy of checkpoint ``init`` with ``cfg.method``; returns the run directory,
     the final checkpoint (loadable by ``grbo.model.checkpoint.load_policy``) and the last row.
+
+    ``init`` is a checkpoint path (any policy checkpoint, e.g. a CAT-K run's ``final.ckpt``) or an
+    in-memory ``(policy, vocab)`` pair (copied; the caller's module is not changed). The frozen
+    KL reference is a copy of the initial policy.
 
     ``scenes`` (a list of B = 1 Scenarios) replaces ``cfg.data``; ``on_iteration(iteration, rows)``
     is called after each iteration (after its checkpoint), e.g. to stop a test run.

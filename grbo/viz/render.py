@@ -132,6 +132,9 @@ class SceneView:
                              bbox=dict(facecolor="white", alpha=0.7, lw=0))
         if legend:
             self._legend()
+        self.dynamic = [self.boxes, self.noses, self.trails, self.pred_marks, self.clock]
+        if self.signals is not None:
+            self.dynamic.append(self.signals)
 
     # ---- static layer -------------------------------------------------------------------
     def _draw_map(self) -> None:

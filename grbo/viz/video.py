@@ -48,11 +48,20 @@ def animation_frames(scn: Scenario, traj: torch.Tensor | np.ndarray | None = Non
     views = [SceneView(ax, scn, tr, title=(titles[g] if titles else None), legend=(g == 0), **view_kw)
              for g, (ax, tr) in enumerate(zip(axes[0], panels))]
     fig.tight_layout()
+    # Blitting: render the static layer (map, axes, legend) once, then per frame only the agents.
+    dynamic = [a for v in views for a in v.dynamic]
+    for art in dynamic:
+        art.set_visible(False)
+    fig.canvas.draw()
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    for art in dynamic:
+        art.set_visible(True)
     frames = []
     for t in (range(NUM_STEPS) if steps is None else steps):
+        fig.canvas.restore_region(background)
         for v in views:
-            v.update(t)
-        fig.canvas.draw()
+            for art in v.update(t):
+                v.ax.draw_artist(art)
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
     return frames
@@ -60,8 +69,6 @@ def animation_frames(scn: Scenario, traj: torch.Tensor | np.ndarray | None = Non
 
 def write_frames(frames: list[np.ndarray], out: str | os.PathLike, fps: float = 1.0 / DT) -> Path:
     """Write frames to ``out`` (.gif or .mp4), atomically (temporary file + rename)."""
-    import imageio.v2 as imageio
-
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in (".gif", ".mp4"):
@@ -71,8 +78,10 @@ def write_frames(frames: list[np.ndarray], out: str | os.PathLike, fps: float = 
     os.close(fd)
     try:
         if suffix == ".gif":
-            imageio.mimsave(tmp, frames, format="GIF", duration=1000.0 / fps, loop=0)
+            _write_gif(tmp, frames, fps)
         else:
+            import imageio.v2 as imageio
+
             h, w = frames[0].shape[:2]
             even = [f[: h - h % 2, : w - w % 2] for f in frames]  # yuv420p needs even sizes
             with imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7,
@@ -85,6 +94,15 @@ def write_frames(frames: list[np.ndarray], out: str | os.PathLike, fps: float = 
             os.unlink(tmp)
         raise
     return out
+
+
+def _write_gif(path: str, frames: list[np.ndarray], fps: float) -> None:
+    """GIF through Pillow with one fast octree palette per frame (much faster than median cut)."""
+    from PIL import Image
+
+    images = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.FASTOCTREE) for f in frames]
+    images[0].save(path, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000 / fps)),
+                   loop=0, optimize=False, disposal=1)
 
 
 def render_animation(scn: Scenario, out: str | os.PathLike, traj: torch.Tensor | np.ndarray | None = None, *,

@@ -10,7 +10,7 @@ Options (keyword arguments):
     four_way_prob: probability of a 4-way rather than a T junction (default 0.65).
     density: multiplies the arrival rates (default 1.0; each scene also draws its own 0.6-1.4).
     cyclist_prob: share of outer-lane, non-left-turning arrivals that are cyclists (0.07).
-    warmup_s: seconds simulated before the log starts (default 14), so queues and flows settle.
+    warmup_s: seconds simulated before the log starts (default 10), so queues and flows settle.
 
 See ``docs/data.md`` for what is modelled and where it differs from real traffic.
 """
@@ -68,7 +68,7 @@ def _attempt(rng: np.random.Generator, sid: str, options: dict) -> Scenario | No
     net = build_network(rng, four_way_prob=float(options.get("four_way_prob", 0.65)),
                         control=options.get("control"))  # type: ignore[arg-type]
     routes = build_routes(net)
-    warmup = int(round(float(options.get("warmup_s", 14.0)) / DT))
+    warmup = int(round(float(options.get("warmup_s", 10.0)) / DT))
     total = warmup + NUM_STEPS
     pool = sample_pool(net, routes, total, rng, density=float(options.get("density", 1.0)),
                        cyclist_prob=float(options.get("cyclist_prob", 0.07)))

@@ -10,7 +10,7 @@ from grbo.data.synth.roads import LANE_WIDTH, LEFT, Network, signal_states
 from grbo.data.synth.routes import CROSSING, SIDEWALK, VEHICLE, Routes
 from grbo.data.synth.traffic import DT, Pool
 
-MOVE_WEIGHT = np.array([0.6, 0.22, 0.18])  # straight, left, right
+MOVE_WEIGHT = np.array([0.5, 0.27, 0.23])  # straight, left, right
 
 
 def _arrivals(rate: float, horizon: float, rng: np.random.Generator, min_gap: float) -> np.ndarray:
@@ -28,7 +28,7 @@ def sample_sizes(kind: np.ndarray, rng: np.random.Generator) -> np.ndarray:
                     rng.uniform(1.45, 1.9, n)], 1)
     big = rng.random(n) < 0.05
     car[big] = np.stack([rng.uniform(7.0, 11.0, n), rng.uniform(2.4, 2.6, n), rng.uniform(2.8, 3.4, n)], 1)[big]
-    ped = np.stack([rng.uniform(0.5, 0.9, n), rng.uniform(0.5, 0.9, n), rng.uniform(1.5, 1.9, n)], 1)
+    ped = np.stack([rng.uniform(0.45, 0.8, n), rng.uniform(0.45, 0.8, n), rng.uniform(1.5, 1.9, n)], 1)
     cyc = np.stack([rng.uniform(1.6, 1.95, n), rng.uniform(0.6, 0.85, n), rng.uniform(1.5, 1.8, n)], 1)
     out = np.where((kind == AgentKind.PEDESTRIAN)[:, None], ped, car)
     return np.where((kind == AgentKind.CYCLIST)[:, None], cyc, out)
@@ -38,13 +38,14 @@ def sample_pool(net: Network, routes: Routes, total_steps: int, rng: np.random.G
                 density: float = 1.0, cyclist_prob: float = 0.07) -> Pool:
     """Vehicles/cyclists per entry lane, pedestrians per crosswalk and sidewalk, parked cars."""
     horizon = total_steps * DT
-    rho = density * rng.uniform(0.6, 1.4)
+    rho = density * rng.uniform(0.75, 1.4)
     rows: list[tuple[int, int, int, float, float]] = []  # (kind, route, step, s_init, v_init)
     for a in net.arms:
         for lanes in a.in_lanes:
             cand = np.flatnonzero(routes.entry_lane == lanes[0])
             w = MOVE_WEIGHT[routes.movement[cand]]
-            rate = rho * rng.uniform(0.07, 0.17) * (1.4 if a.major else 1.0)
+            rate = rho * rng.uniform(0.05, 0.12) * (1.4 if a.major else 1.0)
+            rate *= 0.6 if net.control == "all_way_stop" else 1.0
             times = _arrivals(rate, horizon, rng, 1.8)
             s_stop = routes.elem_s0[cand[0]]
             init = np.cumsum(8.0 + rng.exponential(18.0 / rho, 12))
@@ -56,10 +57,10 @@ def sample_pool(net: Network, routes: Routes, total_steps: int, rng: np.random.G
                 kind = AgentKind.CYCLIST if cyc else AgentKind.VEHICLE
                 rows.append((int(kind), r, step, s, 0.0 if s <= 0 else net.speed_limit * 0.6))
     for r in np.flatnonzero(routes.kind != VEHICLE):
-        rate = rho * (rng.uniform(0.01, 0.05) if routes.kind[r] == CROSSING else rng.uniform(0.005, 0.02))
+        rate = rho * (rng.uniform(0.006, 0.03) if routes.kind[r] == CROSSING else rng.uniform(0.003, 0.012))
         for t in _arrivals(rate, horizon, rng, 2.0):
             rows.append((int(AgentKind.PEDESTRIAN), int(r), int(t / DT), 0.0, 0.0))
-        if routes.kind[r] == SIDEWALK and rng.random() < 0.25 * rho:
+        if routes.kind[r] == SIDEWALK and rng.random() < 0.15 * rho:
             rows.append((int(AgentKind.PEDESTRIAN), int(r), 0, float(rng.uniform(1, routes.length[r] - 1)), 1.2))
     parked = _parked(net, rng)
     kind = np.array([r[0] for r in rows] + [int(AgentKind.VEHICLE)] * len(parked), dtype=np.int64)
@@ -68,7 +69,7 @@ def sample_pool(net: Network, routes: Routes, total_steps: int, rng: np.random.G
     s_init = np.array([r[3] for r in rows] + [1.0] * len(parked))
     v_init = np.array([r[4] for r in rows] + [0.0] * len(parked))
     ped = kind == AgentKind.PEDESTRIAN
-    d_mean = np.where(ped, np.clip(rng.normal(-0.7, 0.35, len(kind)), -1.5, 0.0), rng.normal(0, 0.12, len(kind)))
+    d_mean = np.where(ped, np.clip(rng.normal(-0.95, 0.2, len(kind)), -1.4, -0.6), rng.normal(0, 0.12, len(kind)))
     d_mean = np.where(kind == AgentKind.CYCLIST, -1.0 + rng.normal(0, 0.1, len(kind)), d_mean)
     pose = np.zeros((len(kind), 3))
     if parked:

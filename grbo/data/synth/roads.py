@@ -95,7 +95,7 @@ def build_network(rng: np.random.Generator, *, four_way_prob: float = 0.65,
     for i, ang in enumerate(angles):
         major = i in major_pair
         n = major_lanes if major else int(rng.choice([1, 2], p=[0.75, 0.25]))
-        arms.append(Arm(float(ang), n, n, np.zeros((0, 2)), major, bool(rng.random() < 0.35)))
+        arms.append(Arm(float(ang), n, n, np.zeros((0, 2)), major, bool(rng.random() < 0.45)))
     half = max(max(a.n_in, a.n_out) for a in arms) * LANE_WIDTH
     core = half + rng.uniform(2.5, 5.0)
     arm_start = core + 5.5
@@ -254,7 +254,7 @@ def signal_states(net: Network, times: np.ndarray, rng: np.random.Generator) -> 
     """
     from grbo.constants import SignalState
 
-    green = rng.uniform(9.0, 22.0, 2)
+    green = rng.uniform(8.0, 18.0, 2)
     amber, red = 3.5, 1.5
     seg = np.array([green[0], amber, red, green[1], amber, red])
     edges = np.concatenate([[0.0], np.cumsum(seg)])

@@ -129,18 +129,19 @@ def _conflicts(r: Routes) -> None:
     veh = r.kind[owner] == VEHICLE
     thr = np.where(veh[:, None] & veh[None], 2.6, 3.2)
     close = dist < thr
-    for i in has:
-        rows = owner == i
-        s_i = np.arange(r.pts.shape[1])[idx[i]] * STEP
-        for j in has:
-            if i == j or (r.kind[i] != VEHICLE and r.kind[j] != VEHICLE):
-                continue
-            if r.kind[i] == VEHICLE and r.entry_lane[i] == r.entry_lane[j]:
-                continue
-            hit = close[np.ix_(rows, owner == j)].any(1)
-            if hit.any():
-                k = np.flatnonzero(hit)
-                r.conf0[i, j], r.conf1[i, j] = s_i[k[0]], s_i[k[-1]]
+    starts = np.concatenate([[0], np.cumsum([len(idx[i]) for i in has])[:-1]])
+    s_pt = np.concatenate([idx[i] for i in has]) * STEP
+    hit = np.logical_or.reduceat(close, starts, axis=1)  # [points, elements]
+    first = np.minimum.reduceat(np.where(hit, s_pt[:, None], np.inf), starts, axis=0)  # [elements, elements]
+    last = np.maximum.reduceat(np.where(hit, s_pt[:, None], -np.inf), starts, axis=0)
+    h = np.array(has)
+    kind, entry = r.kind[h], r.entry_lane[h]
+    skip = (kind[:, None] != VEHICLE) & (kind[None] != VEHICLE)
+    skip |= (kind[:, None] == VEHICLE) & (entry[:, None] == entry[None])
+    np.fill_diagonal(skip, True)
+    ok = np.isfinite(first) & ~skip
+    r.conf0[np.ix_(h, h)] = np.where(ok, first, np.nan)
+    r.conf1[np.ix_(h, h)] = np.where(ok, last, np.nan)
 
 
 __all__ = ["Routes", "build_routes", "VEHICLE", "CROSSING", "SIDEWALK", "STRAIGHT", "LEFT", "RIGHT"]

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from grbo.constants import AgentKind, SignalState
-from grbo.data.synth.idm import Drivers, idm_accel, time_to_reach
+from grbo.data.synth.idm import Drivers, idm_accel, time_to_reach  # noqa: F401
 from grbo.data.synth.routes import STEP, VEHICLE, Routes
 
 DT = 0.1
@@ -93,8 +93,8 @@ class Simulator:
         f = np.clip(self.s / STEP, 0, self.r.pts.shape[1] - 1.001)
         i0 = f.astype(int)
         w = (f - i0)[:, None]
-        pts = self.r.pts[self.rr]
-        xy = pts[np.arange(len(f)), i0] * (1 - w) + pts[np.arange(len(f)), i0 + 1] * w
+        pts = self.r.pts
+        xy = pts[self.rr, i0] * (1 - w) + pts[self.rr, i0 + 1] * w
         h = self.r.heading[self.rr, np.minimum(i0 + (w[:, 0] > 0.5), self.r.pts.shape[1] - 1)]
         xy = xy + self.lat[:, None] * np.stack([-np.sin(h), np.cos(h)], 1)
         xy = np.where(self.moving[:, None], xy, self.p.park_pose[:, :2])
@@ -161,11 +161,15 @@ class Simulator:
         eta_i = time_to_reach(d_exit, self.v[:, None], self.d.a_max[:, None], vmax[:, None])
         cleared = (self.s - self.length / 2)[None] > self.c1.T + 0.5
         in_zone = (d_enter < 0) & ~cleared
-        j_prio = self.prio_ij.T | (self.tie & (self.arrival[None] < self.arrival[:, None]))
+        # A strict order per pair: static priority, then arrival time, then index.
+        n = len(self.s)
+        earlier = (self.arrival[None] < self.arrival[:, None]) | (
+            (self.arrival[None] == self.arrival[:, None]) & (np.arange(n)[None] < np.arange(n)[:, None]))
+        j_prio = self.prio_ij.T | (self.tie & earlier)
         live = self.conflict & present[None] & ~cleared
-        committed = self.go[None] & (self.locked[None] | j_prio | (eta_j < 2.0))
+        committed = self.go[None] & (self.locked[None] | j_prio)
         block = live & (in_zone | (committed & (eta_j < eta_i + self.d.gap[:, None]))
-                        | (j_prio & wants[None] & ~self.go[None]))
+                        | (self.tie & j_prio & wants[None] & ~self.go[None]))
         np.fill_diagonal(block, False)
         go = gate & ~block.any(1)
         new = go & ~self.go
@@ -181,8 +185,10 @@ class Simulator:
         gap, vlead = self._leader_on_route(present)
         g2, v2 = self._corridor(xy, h, present)
         front = self.s + self.length / 2
-        stop = np.where(~self.locked & ~self.go & np.isfinite(self.s0), self.s0 - 0.6 - front, np.inf)
-        stop = np.where(stop < -0.5, np.inf, stop)  # already past the line: nothing to stop for
+        # The IDM keeps its jam distance s0 to an obstacle; add it back so the stop is ~0.8 m before the line.
+        to_line = self.s0 - front
+        stop = np.where(~self.locked & ~self.go & np.isfinite(self.s0) & (to_line > -0.5),
+                        to_line - 0.8 + self.d.s0, np.inf)
         cleared = (self.s - self.length / 2)[None] > self.c1.T + 0.5
         j_in = present[None] & ((self.s + self.length / 2)[None] > self.c0.T)
         zone_gap = np.where(self.conflict & j_in & ~cleared, self.c0 - 0.8 - front[:, None], np.inf)
@@ -212,7 +218,8 @@ class Simulator:
         self._spawn(t)
         present = self.active
         xy, h = self.poses()
-        self._decide(t, present)
+        if t % 2 == 0:  # drivers re-decide at 5 Hz
+            self._decide(t, present)
         gap, vlead = self._obstacle(present, xy, h)
         vlim = self.r.vlim[self.rr, np.clip((self.s / STEP).astype(int), 0, self.r.vlim.shape[1] - 1)]
         v0 = np.minimum(self.d.v0, vlim)
@@ -222,28 +229,58 @@ class Simulator:
         acc = np.where(cmd < -3.0, np.minimum(acc, cmd), acc)  # emergencies skip the lag
         self.noise = 0.9 * self.noise + self.rng.normal(0, 0.06, len(acc)) * ~self.ped
         acc = np.clip(acc + self.noise * (self.v > 0.5), -7.5, self.d.a_max * 1.2)
+        # Drivers at a standstill wait until the gap has opened by a metre (no creeping).
+        hold = (self.v < 0.2) & (gap < self.d.s0 + 1.0) & (acc > 0)
+        acc = np.where(hold, 0.0, acc)
         v_new = np.maximum(self.v + acc * DT, 0.0)
+        v_new = np.where(hold | (v_new < 0.05) & (acc < 0), 0.0, v_new)
         mv = present & self.moving
         self.s = np.where(mv, self.s + (self.v + v_new) / 2 * DT, self.s)
         self.v = np.where(mv, v_new, self.v)
         self.acc = np.where(mv, acc, self.acc)
-        sig = np.where(self.ped, 0.05, 0.03)
-        self.lat += np.where(mv, (self.p.d_mean - self.lat) * DT / 3.0 + self.rng.normal(0, 1, len(acc)) * sig, 0)
+        sig = np.where(self.ped, 0.02, 0.03)
+        sig = sig * np.minimum(self.v / 3.0, 1.0)  # lateral drift needs motion: standing agents stay put
+        self.lat += np.where(mv, (self.p.d_mean - self.lat) * DT / 3.0 * np.minimum(self.v, 1.0)
+                             + self.rng.normal(0, 1, len(acc)) * sig, 0)
         gone = mv & (self.s >= self.r.length[self.rr] - 0.5)
         self.done |= gone
         self.active &= ~gone
 
-    def run(self, warmup: int, steps: int) -> Tracks:
-        """Simulate ``warmup`` unrecorded steps, then record ``steps`` steps."""
+    # ---- compaction: run windows of steps on the agents that can be present ---------------
+    _STATE = ("s", "v", "acc", "noise", "lat", "active", "done", "go", "locked", "stopped", "arrival")
+    _CONST = ("moving", "rr", "length", "width", "ped", "s0", "entry")
+    _PAIR = ("c0", "c1", "conflict", "prio_ij", "tie")
+
+    def _subset(self, idx: np.ndarray) -> Simulator:
+        sub = object.__new__(Simulator)
+        sub.r, sub.rng, sub.gate_state, sub.stop_rule, sub.prio = self.r, self.rng, self.gate_state, \
+            self.stop_rule, self.prio
+        sub.p = Pool(**{k: getattr(self.p, k)[idx] for k in Pool.__dataclass_fields__})
+        sub.d = Drivers(**{k: getattr(self.d, k)[idx] for k in Drivers.__dataclass_fields__})
+        for k in self._STATE + self._CONST:
+            setattr(sub, k, getattr(self, k)[idx].copy())
+        for k in self._PAIR:
+            setattr(sub, k, getattr(self, k)[np.ix_(idx, idx)])
+        return sub
+
+    def run(self, warmup: int, steps: int, window: int = 10) -> Tracks:
+        """Simulate ``warmup`` unrecorded steps, then record ``steps`` steps. Every ``window`` steps
+        the agents that exist or may spawn soon are gathered into a compact sub-simulation."""
         n = len(self.s)
         out = Tracks(np.zeros((n, steps, 2)), np.zeros((n, steps)), np.zeros((n, steps)),
                      np.zeros((n, steps), bool))
-        for t in range(warmup + steps):
-            if t >= warmup:
-                xy, h = self.poses()
-                k = t - warmup
-                out.xy[:, k], out.heading[:, k], out.speed[:, k] = xy, h, self.v
-                out.active[:, k] = self.active
-            self.step(t)
+        total = warmup + steps
+        for w0 in range(0, total, window):
+            live = np.flatnonzero(~self.done & (self.active | (self.p.spawn_step < w0 + window)))
+            sub = self._subset(live)
+            for t in range(w0, min(w0 + window, total)):
+                if t >= warmup:
+                    xy, h = sub.poses()
+                    k = t - warmup
+                    out.xy[live, k], out.heading[live, k], out.speed[live, k] = xy, h, sub.v
+                    out.active[live, k] = sub.active
+                sub.step(t)
+            for k in self._STATE:
+                getattr(self, k)[live] = getattr(sub, k)
         out.speed[~self.moving] = 0.0
         return out

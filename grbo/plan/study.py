@@ -1,0 +1,302 @@
+"""The closed-loop study: Top-K vs hybrid Warm-K/Top-K (and variants) on selected scenes and
+seeds, written as per-scene metrics (JSON, CSV), a summary (``summary.json``), a markdown table
+in the paper's form and side-by-side GIFs of two strategies on the same scene.
+
+A strategy string is a base (``topk``, ``warmk``, ``hybrid``) with optional options beyond the
+paper: ``+global`` (multi-agent Best-of-N score) and ``+adaptive`` (T_w from plan agreement),
+e.g. ``hybrid+adaptive``. All strategies draw the same number of candidates per step.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from grbo.data.scenario import Scenario
+from grbo.errors import ConfigError
+from grbo.fsutil import atomic_write_json, atomic_write_text
+from grbo.metrics.closed_loop import SceneMetrics, aggregate
+from grbo.plan.cost import SimStepCost, episode_metrics
+from grbo.plan.planner import ClosedLoopPlanner, PlannerConfig, PlanResult
+from grbo.plan.scenes import classify_scene
+from grbo.plan.source import EngineSource
+from grbo.sampling.best_of_n import BestOfNConfig
+
+BASES = ("topk", "warmk", "hybrid")
+OPTIONS = ("global", "adaptive")
+LABELS = {"topk": "Top-K", "warmk": "Warm-K", "hybrid": "Hybrid Warm-K/Top-K"}
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """What the study runs (defaults: the paper's comparison at CPU scale)."""
+
+    strategies: tuple[str, ...] = ("topk", "hybrid")
+    seeds: tuple[int, ...] = (0, 1, 2)
+    bon: BestOfNConfig = field(default_factory=BestOfNConfig)
+    others: str = "policy"  # "policy" (reactive sim agents) or "log" (log replay)
+    num_replans: int = 16
+    temperature: float = 1.0
+    gif_scenes: int = 2  # scenes with a side-by-side GIF of the first two strategies
+    gif_stride: int = 2  # draw every n-th 10 Hz step
+
+    def __post_init__(self) -> None:
+        for s in self.strategies:
+            parse_strategy(s)
+        if not self.seeds:
+            raise ConfigError("StudyConfig.seeds: need at least one seed")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def parse_strategy(name: str) -> tuple[str, dict[str, Any]]:
+    """``"hybrid+global+adaptive"`` -> (``"hybrid"``, BestOfNConfig overrides)."""
+    base, *opts = name.split("+")
+    if base not in BASES or any(o not in OPTIONS for o in opts):
+        raise ConfigError(f"strategy {name!r}: base one of {BASES}, options from {OPTIONS} joined by '+'")
+    over: dict[str, Any] = {}
+    if "global" in opts:
+        over["score"] = "global"
+    if "adaptive" in opts:
+        over["adaptive_t_warm"] = True
+    return base, over
+
+
+def planner_for(policy: Any, strategy: str, cfg: StudyConfig) -> ClosedLoopPlanner:
+    """The closed-loop planner of one strategy over ``policy`` (shared engine, one source)."""
+    base, over = parse_strategy(strategy)
+    bon = dataclasses.replace(cfg.bon, **over)
+    if bon.adaptive_t_warm and base != "hybrid":
+        raise ConfigError(f"strategy {strategy!r}: +adaptive needs the hybrid set (it compares Top-K samples)")
+    pcfg = PlannerConfig(strategy=base, bon=bon, others=cfg.others, num_replans=cfg.num_replans)  # type: ignore[arg-type]
+    source = EngineSource(policy, k=bon.k, temperature=cfg.temperature)
+    return ClosedLoopPlanner(source, SimStepCost(all_agents=bon.score == "global"), pcfg)
+
+
+def run_scenes(policy: Any, scenes: Sequence[tuple[Scenario, str]], cfg: StudyConfig, *,
+               log: Callable[[str], None] = print, keep: int = 0) -> tuple[list[SceneMetrics], dict]:
+    """Plan every (scene, scene_type) with every strategy and seed.
+
+    Returns the per-episode metrics and, for the first ``keep`` scenes, the executed world
+    trajectories ``{scenario_id: {strategy: [A, 91, 3]}}`` of seed ``cfg.seeds[0]`` (for GIFs).
+    """
+    planners = {s: planner_for(policy, s, cfg) for s in cfg.strategies}
+    rows: list[SceneMetrics] = []
+    kept: dict[str, dict[str, torch.Tensor]] = {}
+    for i, (scn, scene_type) in enumerate(scenes):
+        sid = scn.scenario_id[0]
+        for strategy, planner in planners.items():
+            for seed in cfg.seeds:
+                t0 = time.perf_counter()
+                res = planner.run(scn, seed=seed)
+                m = episode_metrics(scn, res, strategy=strategy, scene_type=scene_type, seed=seed)
+                rows.append(m)
+                log(f"plan/ scene {i + 1}/{len(scenes)} {sid} ({scene_type}) {strategy} seed {seed}: "
+                    f"progress {m.progress:.3f} accel {m.accel:.2f} collision {int(m.collision)} "
+                    f"consistency {m.consistency:.2f} m ({time.perf_counter() - t0:.1f} s)")
+                if i < keep and seed == cfg.seeds[0]:
+                    kept.setdefault(sid, {})[strategy] = _world_traj(res)
+    return rows, kept
+
+
+def _world_traj(res: PlanResult) -> torch.Tensor:
+    return torch.cat([res.xyz[..., :2], res.heading[..., None]], -1).cpu()  # [A, 91, 3]
+
+
+def select_for_study(scenes: Iterable[Scenario], types: tuple[str, ...] = ("straight", "right_turn"),
+                     max_per_type: int | None = None, unprotected_only: bool = True) -> list[tuple[Scenario, str]]:
+    """Classify scenes (``grbo.plan.scenes``) and keep unprotected ones of the wanted types."""
+    out: list[tuple[Scenario, str]] = []
+    count = {t: 0 for t in types}
+    for batch in scenes:
+        for b in range(batch.num_scenes):
+            scn = batch.scene(b) if batch.num_scenes > 1 else batch
+            info = classify_scene(scn)
+            if info.scene_type in count and (info.unprotected or not unprotected_only):
+                if max_per_type is None or count[info.scene_type] < max_per_type:
+                    out.append((scn, info.scene_type))
+                    count[info.scene_type] += 1
+    return out
+
+
+def summary_rows(rows: Sequence[SceneMetrics]) -> list[dict]:
+    """``aggregate`` rows in the summary.json schema (plus off-road, consistency std, timing)."""
+    keys = ("strategy", "scene_type", "progress_mean", "progress_std", "accel_mean", "accel_std",
+            "collision_rate", "consistency_mean", "scenes", "seeds", "offroad_rate", "consistency_std",
+            "replan_s", "n")
+    return [{k: _clean(r[k]) for k in keys} for r in aggregate(rows)]
+
+
+def _clean(v: Any) -> Any:
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
+def markdown_table(summary: Sequence[dict], baseline: str = "topk") -> str:
+    """The paper's table: per scene type, each strategy's progress, acceleration, collisions
+    (mean +- std over scenes and seeds), consistency, and the change against ``baseline``."""
+    lines = ["| scene | strategy | progress (%) | mean abs. accel. (m/s^2) | collision (%) | "
+             "plan consistency (m) | vs Top-K: progress | vs Top-K: accel. |",
+             "|---|---|---|---|---|---|---|---|"]
+    for st in sorted({r["scene_type"] for r in summary}):
+        group = [r for r in summary if r["scene_type"] == st]
+        base = next((r for r in group if r["strategy"] == baseline), None)
+        for r in group:
+            rel_p = rel_a = ""
+            if base is not None and r is not base and base["progress_mean"] and base["accel_mean"]:
+                rel_p = f"{100 * (r['progress_mean'] / base['progress_mean'] - 1):+.1f}%"
+                rel_a = f"{100 * (r['accel_mean'] / base['accel_mean'] - 1):+.1f}%"
+            name = "+".join([LABELS.get(r["strategy"].split("+")[0], r["strategy"])] + r["strategy"].split("+")[1:])
+            lines.append(
+                f"| {st} ({r['scenes']} scenes x {r['seeds']} seeds) | {name} | "
+                f"{100 * r['progress_mean']:.1f} ± {100 * r['progress_std']:.1f} | "
+                f"{r['accel_mean']:.2f} ± {r['accel_std']:.2f} | {100 * r['collision_rate']:.1f} | "
+                f"{_fmt(r['consistency_mean'])} | {rel_p} | {rel_a} |")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(v: float | None) -> str:
+    return "n/a" if v is None else f"{v:.2f}"
+
+
+def write_outputs(out_dir: str | Path, rows: Sequence[SceneMetrics], config: dict,
+                  kept: dict | None = None, scenes: Sequence[tuple[Scenario, str]] = (),
+                  gif_stride: int = 2) -> dict:
+    """Write per_scene.json / .csv, summary.json, table.md and GIFs; returns the summary."""
+    out = Path(out_dir)
+    per = [r.as_dict() for r in rows]
+    atomic_write_json(out / "per_scene.json", {"rows": per})
+    buf = io.StringIO()
+    if per:
+        w = csv.DictWriter(buf, fieldnames=list(per[0]))
+        w.writeheader()
+        w.writerows(per)
+    atomic_write_text(out / "per_scene.csv", buf.getvalue())
+    summary = {"rows": summary_rows(rows), "config": config}
+    atomic_write_json(out / "summary.json", summary)
+    table = markdown_table(summary["rows"])
+    atomic_write_text(out / "table.md", "# Closed-loop planning\n\n" + table)
+    if kept:
+        by_id = {s.scenario_id[0]: s for s, _ in scenes}
+        for sid, trajs in kept.items():
+            names = list(trajs)[:2]
+            if len(names) == 2 and sid in by_id:
+                write_side_by_side(by_id[sid], [trajs[n] for n in names], names, out / "gifs" / f"{sid}.gif",
+                                   stride=gif_stride)
+    return summary
+
+
+def write_side_by_side(scn: Scenario, trajs: Sequence[torch.Tensor], names: Sequence[str], path: Path,
+                       stride: int = 2) -> Path:
+    """A GIF with one panel per strategy (executed worlds [A, 91, 3]) on the same scene."""
+    from grbo.viz.video import render_animation  # matplotlib only when drawing
+
+    steps = list(range(0, 91, max(1, stride)))
+    titles = [LABELS.get(n.split("+")[0], n) + "".join(f" +{o}" for o in n.split("+")[1:]) for n in names]
+    return render_animation(scn, path, list(trajs), titles=titles, steps=steps, fps=10.0 / max(1, stride))
+
+
+UNPROTECTED_CONTROLS = ("two_way_stop", "all_way_stop", "yield")
+
+
+def synthetic_scenes(max_per_type: int, seed: int = 0, max_attempts: int = 400,
+                     types: tuple[str, ...] = ("straight", "right_turn")) -> list[tuple[Scenario, str]]:
+    """Generated unprotected-junction scenes (``grbo.data.synth``, junction control cycling over
+    stop / yield kinds) until each type has ``max_per_type`` scenes or ``max_attempts`` ran out."""
+    from grbo.data.synth import generate_scene
+
+    out: list[tuple[Scenario, str]] = []
+    count = {t: 0 for t in types}
+    for i in range(max_attempts):
+        if all(c >= max_per_type for c in count.values()):
+            break
+        scn = generate_scene(seed, i, control=UNPROTECTED_CONTROLS[i % len(UNPROTECTED_CONTROLS)])
+        info = classify_scene(scn)
+        if info.scene_type in count and info.unprotected and count[info.scene_type] < max_per_type:
+            out.append((scn, info.scene_type))
+            count[info.scene_type] += 1
+    return out
+
+
+def load_study_scenes(data: str | Sequence[str] | None = None, scene_list: str | Path | None = None,
+                      synthetic: int = 0, synthetic_seed: int = 0,
+                      max_per_type: int | None = None) -> list[tuple[Scenario, str]]:
+    """Scenes of the study: from files (classified, or typed by a scene list's keys) plus
+    ``synthetic`` generated scenes per type."""
+    from grbo.data.womd import read_scenarios
+    from grbo.plan.scenes import load_scene_list
+
+    out: list[tuple[Scenario, str]] = []
+    if data:
+        if scene_list is not None:
+            wanted = {sid: t for t, ids in load_scene_list(scene_list).items() if t != "scenes" for sid in ids}
+            typed = [(s, wanted[s.scenario_id[0]]) for s in read_scenarios(data) if s.scenario_id[0] in wanted]
+            count: dict[str, int] = {}
+            for s, t in typed:
+                if max_per_type is None or count.get(t, 0) < max_per_type:
+                    out.append((s, t))
+                    count[t] = count.get(t, 0) + 1
+        else:
+            out += select_for_study(read_scenarios(data), max_per_type=max_per_type)
+    if synthetic:
+        out += synthetic_scenes(synthetic, synthetic_seed)
+    return out
+
+
+def run_closed_loop_study(checkpoint: str | Path | None = None, *, policy: Any = None,
+                          data: str | Sequence[str] | None = None, scene_list: str | Path | None = None,
+                          synthetic: int = 0, synthetic_seed: int = 0, max_per_type: int | None = None,
+                          out_dir: str | Path = "results/closed_loop", cfg: StudyConfig = StudyConfig(),
+                          scenes: Sequence[tuple[Scenario, str]] | None = None, device: str = "cpu",
+                          log: Callable[[str], None] = print) -> dict:
+    """Run the closed-loop study and write ``out_dir``/summary.json (rows {strategy, scene_type,
+    progress_mean, progress_std, accel_mean, accel_std, collision_rate, consistency_mean, scenes,
+    seeds, ...}, config), table.md, per_scene.json/.csv, scenes.json and gifs/. Give a
+    ``checkpoint`` (``grbo.model.checkpoint``) or a loaded ``policy``; scenes from ``data``
+    (optionally restricted/typed by ``scene_list``) and/or ``synthetic`` generated ones per type,
+    or ready ``scenes`` [(Scenario, scene_type)]. Returns the summary dict."""
+    from grbo.plan.scenes import save_scene_list
+
+    meta: dict[str, Any] = {}
+    if policy is None:
+        if checkpoint is None:
+            raise ConfigError("run_closed_loop_study: give checkpoint or policy")
+        from grbo.model.checkpoint import load_policy
+
+        policy, _vocab, meta = load_policy(checkpoint, device)
+    if hasattr(policy, "eval"):
+        policy.eval()
+    scenes = list(scenes or []) + load_study_scenes(data, scene_list, synthetic, synthetic_seed, max_per_type)
+    if not scenes:
+        raise ConfigError(f"run_closed_loop_study: no unprotected straight / right-turn scenes in data={data!r} "
+                          f"scene_list={scene_list!r} synthetic={synthetic}")
+    scenes = [(s.to(device), t) for s, t in scenes]
+    out = Path(out_dir)
+    sel: dict[str, Any] = {}
+    for s, t in scenes:
+        sel.setdefault(t, []).append(s.scenario_id[0])
+    save_scene_list(out / "scenes.json", sel, data=str(data), synthetic=synthetic, synthetic_seed=synthetic_seed)
+    log(f"plan/ {len(scenes)} scenes ({ {t: len(v) for t, v in sel.items()} }), strategies {cfg.strategies}, "
+        f"seeds {cfg.seeds}")
+    t0 = time.perf_counter()
+    rows, kept = run_scenes(policy, scenes, cfg, log=log, keep=cfg.gif_scenes)
+    config = {**cfg.to_dict(), "checkpoint": str(checkpoint) if checkpoint else None, "data": data,
+              "scene_list": str(scene_list) if scene_list else None, "synthetic": synthetic,
+              "synthetic_seed": synthetic_seed, "device": device, "torch_threads": torch.get_num_threads(),
+              "wall_s": round(time.perf_counter() - t0, 1), "model": _jsonable(meta.get("model_config"))}
+    return write_outputs(out, rows, config, kept, scenes, cfg.gif_stride)
+
+
+def _jsonable(x: Any) -> Any:
+    if x is None or isinstance(x, (str, int, float, bool, list, dict)):
+        return x
+    return x.to_dict() if hasattr(x, "to_dict") else str(x)

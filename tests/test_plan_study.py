@@ -1,0 +1,63 @@
+"""The closed-loop study writer (grbo.plan.study) and the ``grbo plan`` command line."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from _plan_helpers import ConstantVelocityPolicy
+from grbo.cli.main import main
+from grbo.errors import ConfigError
+from grbo.plan.fixtures import four_way_scene, grid_vocab
+from grbo.plan.study import StudyConfig, markdown_table, parse_strategy, run_closed_loop_study
+from grbo.sampling.best_of_n import BestOfNConfig
+
+SCHEMA = {"strategy", "scene_type", "progress_mean", "progress_std", "accel_mean", "accel_std",
+          "collision_rate", "consistency_mean", "scenes", "seeds"}
+
+
+def test_study_writes_summary_table_csv_and_gif(tmp_path):
+    scenes = [(four_way_scene("straight"), "straight"), (four_way_scene("right"), "right_turn")]
+    cfg = StudyConfig(strategies=("topk", "hybrid", "hybrid+global", "hybrid+adaptive"), seeds=(0, 1),
+                      bon=BestOfNConfig(n_warm=2, n_topk=2, k=8), num_replans=2, gif_scenes=1, gif_stride=30)
+    summary = run_closed_loop_study(policy=ConstantVelocityPolicy(grid_vocab()), scenes=scenes,
+                                    out_dir=tmp_path, cfg=cfg, log=lambda s: None)
+    rows = summary["rows"]
+    assert len(rows) == 8 and all(SCHEMA <= set(r) for r in rows)
+    assert {(r["scenes"], r["seeds"]) for r in rows} == {(1, 2)}
+    assert all(0.0 <= r["progress_mean"] <= 1.0 and r["accel_mean"] > 0 for r in rows)
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["rows"] == rows and on_disk["config"]["strategies"] == list(cfg.strategies)
+    with open(tmp_path / "per_scene.csv") as f:
+        assert len(list(csv.DictReader(f))) == 2 * 4 * 2  # scenes x strategies x seeds
+    table = (tmp_path / "table.md").read_text()
+    assert table.count("| straight (1 scenes x 2 seeds) |") == 4 and "Hybrid Warm-K/Top-K+adaptive" in table
+    assert (tmp_path / "gifs" / "four_way_straight.gif").stat().st_size > 10_000
+    assert json.loads((tmp_path / "scenes.json").read_text())["right_turn"] == ["four_way_right"]
+
+
+def test_table_reports_change_against_top_k():
+    rows = [{"strategy": "topk", "scene_type": "straight", "progress_mean": 0.5, "progress_std": 0.1,
+             "accel_mean": 2.0, "accel_std": 0.5, "collision_rate": 0.25, "consistency_mean": 1.5,
+             "scenes": 3, "seeds": 2},
+            {"strategy": "hybrid", "scene_type": "straight", "progress_mean": 0.6, "progress_std": 0.05,
+             "accel_mean": 1.0, "accel_std": 0.2, "collision_rate": 0.0, "consistency_mean": None,
+             "scenes": 3, "seeds": 2}]
+    table = markdown_table(rows)
+    assert "| 50.0 ± 10.0 | 2.00 ± 0.50 | 25.0 | 1.50 |" in table
+    assert "| +20.0% | -50.0% |" in table and "n/a" in table
+
+
+def test_strategy_names():
+    assert parse_strategy("hybrid+global+adaptive") == ("hybrid", {"score": "global", "adaptive_t_warm": True})
+    with pytest.raises(ConfigError, match="greedy"):
+        parse_strategy("greedy")
+    with pytest.raises(ConfigError, match="social"):
+        StudyConfig(strategies=("topk+social",))
+
+
+def test_cli_needs_scenes(capsys, tmp_path):
+    rc = main(["plan", "--checkpoint", str(tmp_path / "x.pt"), "--out", str(tmp_path / "o")])
+    assert rc == 2 and "--data PATH and/or --synthetic N" in capsys.readouterr().err
