@@ -35,7 +35,8 @@ def _best(fn, repeat: int = 3) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data/womd")
     args = parser.parse_args()
@@ -54,8 +55,9 @@ def main() -> None:
     vocab = build_from_windows(windows, BuildConfig())
     res["cluster_s"] = time.perf_counter() - t0
     res["num_data_tokens"] = vocab.meta["num_data_tokens"]
-    big = [np.concatenate([w] * 20) + np.random.default_rng(0).normal(0, 0.02, (20 * len(w), 6, 3)).astype(np.float32)
-           for w in windows]  # ~20x the samples, as from ~350 scenes
+    rng = np.random.default_rng(0)  # ~20x the samples (as from ~350 scenes): jittered copies
+    big = [np.concatenate([w] * 20) + rng.normal(0, 0.02, (20 * len(w), 6, 3)).astype(np.float32)
+           for w in windows]
     t0 = time.perf_counter()
     build_from_windows(big, BuildConfig())
     res["cluster_s_20x_samples"] = time.perf_counter() - t0
@@ -71,13 +73,16 @@ def main() -> None:
     res["segment_map_ms_max"] = 1000 * float(np.max(seg))
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out / "bench_tokens.json", res)
-    md = ["# bench_tokens", "", f"{len(scenes)} real scenes, {agents} agents, {res['threads']} torch threads", "",
+    md = ["# bench_tokens", "",
+          f"{len(scenes)} real scenes, {agents} agents, {res['threads']} torch threads", "",
           f"- window collection: {1000 * res['collect_s_per_scene']:.1f} ms/scene",
           f"- k-disk clustering, 2048 tokens x 3 types: {res['cluster_s']:.1f} s "
           f"({res['cluster_s_20x_samples']:.1f} s with 20x the samples {res['samples_20x']})",
-          f"- tokenize: {res['tokenize_batched_s']:.2f} s batched, {res['tokenize_one_by_one_s']:.2f} s one by one "
+          f"- tokenize: {res['tokenize_batched_s']:.2f} s batched, "
+          f"{res['tokenize_one_by_one_s']:.2f} s one by one "
           f"({res['tokenize_agents_per_s']:.0f} agents/s batched)",
-          f"- segment_map: median {res['segment_map_ms_median']:.1f} ms, max {res['segment_map_ms_max']:.1f} ms per scene"]
+          f"- segment_map: median {res['segment_map_ms_median']:.1f} ms, "
+          f"max {res['segment_map_ms_max']:.1f} ms per scene"]
     atomic_write_text(args.out / "bench_tokens.md", "\n".join(md) + "\n")
     print("\n".join(md))
 

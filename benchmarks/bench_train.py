@@ -74,10 +74,12 @@ def worker(args: argparse.Namespace) -> None:
     rows = list(csv.DictReader(open(sorted((out / "csv").glob("version_*/metrics.csv"))[-1])))
     rates = [float(r["train/scenes_per_s"]) for r in rows if r.get("train/scenes_per_s")]
     rates = rates[max(args.warmup - 1, 0):]
-    from grbo.model.policy import count_parameters  # noqa: F401  (parameter count below)
-    from grbo.model.policy import SmartPolicy  # noqa: F401
+    from grbo.model.policy import SmartPolicy, count_parameters
+    from grbo.tokens.vocab import MotionVocab
+
+    params = count_parameters(SmartPolicy(cfg.model, MotionVocab.load(args.vocab)))
     rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    res = {"model": args.worker, "scenes_per_s": statistics.median(rates), "scenes_per_s_all": rates,
+    res = {"model": args.worker, "parameters": params, "scenes_per_s": statistics.median(rates), "scenes_per_s_all": rates,
            "peak_rss_gb": rss_gb, "wall_s": wall, "device": "cuda" if torch.cuda.is_available() else "cpu",
            "threads": args.threads, "precision": args.precision}
     if torch.cuda.is_available():

@@ -72,3 +72,24 @@ def synthetic_inputs(vocab: SimpleNamespace, *, num_scenes: int = 1, num_agents:
         map_point_type=torch.randint(0, 10, (b, s), generator=g),
         map_polygon=torch.randint(0, 4, (b, s), generator=g), map_light=torch.randint(0, 5, (b, s), generator=g),
         map_valid=torch.rand(b, s, generator=g) > 0.1, origin=torch.tensor([[100.0, -50.0, 0.3]]).expand(b, 3))
+
+
+def permute_agents(inp: PolicyInputs, perm: torch.Tensor) -> PolicyInputs:
+    """The same scenes with the agent axis reordered by ``perm`` [A]."""
+    import dataclasses
+
+    per_agent = {f.name for f in dataclasses.fields(inp) if not f.name.startswith("map_") and f.name != "origin"}
+    return dataclasses.replace(inp, **{k: getattr(inp, k)[:, perm] for k in per_agent})
+
+
+def small_config(k: int = 32, **kw):
+    """A nano-shaped config for fast tests (K tokens, dropout off)."""
+    from grbo.model.config import ModelConfig
+
+    return ModelConfig.preset("nano", vocab_size=k, dropout=0.0, **kw)
+
+
+def shared_dir():
+    from pathlib import Path
+
+    return Path(__file__).resolve().parents[2] / "shared"

@@ -11,7 +11,7 @@ import torch
 from _tokens_helpers import make_scenario
 
 from grbo.constants import LaneType, MapKind, RoadEdgeType, RoadLineType
-from grbo.tokens.map_tokens import polygon_to_polyline, segment_map
+from grbo.tokens.map_tokens import polygons_to_polylines, segment_map
 
 WOMD = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
 
@@ -54,8 +54,10 @@ def test_gap_split_short_features_and_rotation():
 
 def test_crosswalk_becomes_two_edges_both_ways():
     cw = torch.tensor([[0.0, 0.0], [4.0, 0.0], [4.0, 10.0], [0.0, 10.0]])
-    line = polygon_to_polyline(cw.double())
-    assert line.shape == (44, 2)  # 2 long edges x 11 points x forward and back
+    line, row = polygons_to_polylines(cw.double(), torch.tensor([0]), torch.tensor([4]))
+    assert line.shape == (44, 2) and (row == 0).all()  # 2 long edges x 11 points x forward and back
+    ends = torch.tensor([[4.0, 0], [4, 10], [4, 10], [4, 0], [0, 10], [0, 0], [0, 0], [0, 10]])
+    assert torch.allclose(line[[0, 10, 11, 21, 22, 32, 33, 43]].float(), ends)
     m = segment_map(_scene([cw], [MapKind.CROSSWALK]))
     assert m.point_type[0].unique().tolist() == [9] and m.polygon_class[0].unique().tolist() == [3]
     headings = torch.round(m.heading[0] / (math.pi / 2)).long().tolist()

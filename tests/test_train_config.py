@@ -14,19 +14,22 @@ from grbo.train.config import (
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
-# Which dataclass reads which YAML (other trainers add their rows here).
-SCHEMAS = {"model": ModelConfig, "pretrain": PretrainConfig}
-
-
-def _schema(path: Path) -> type | None:
+def _schema(path: Path) -> type:
+    """Which dataclass reads a YAML under configs/: by folder (model/) or file-name prefix."""
     if path.parent.name == "model":
         return ModelConfig
-    return PretrainConfig if path.stem.startswith("pretrain") else None
+    if path.stem.startswith("pretrain"):
+        return PretrainConfig
+    if path.stem.startswith("posttrain"):
+        from grbo.train.posttrain_config import PosttrainConfig
+
+        return PosttrainConfig
+    raise AssertionError(f"{path}: no config class is known for this file; add it to _schema")
 
 
-def test_every_pretrain_and_model_yaml_loads():
+def test_every_yaml_under_configs_loads():
     files = sorted(CONFIGS.rglob("*.yaml"))
-    loaded = {p.name: load_config(cls, p) for p in files if (cls := _schema(p)) is not None}
+    loaded = {p.name: load_config(_schema(p), p) for p in files}
     assert {"nano.yaml", "mini.yaml", "tiny.yaml", "pretrain_nano.yaml", "pretrain_mini.yaml",
             "pretrain_tiny.yaml", "pretrain_overfit4.yaml"} <= set(loaded)
     # the model YAMLs spell out exactly the presets
@@ -119,3 +122,15 @@ def test_missing_file_and_base_loop(tmp_path):
     (tmp_path / "b.yaml").write_text("base: a.yaml\n")
     with pytest.raises(ConfigError, match="loops back"):
         load_config(PretrainConfig, tmp_path / "a.yaml")
+
+
+def test_cli_prints_resolved_config_and_reports_bad_keys(capsys):
+    from grbo.cli.main import main
+
+    f = str(CONFIGS / "train" / "pretrain_nano.yaml")
+    assert main(["pretrain", "--config", f, "optim.lr=2e-4", "--out", "runs/x", "--print-config"]) == 0
+    text = capsys.readouterr().out
+    assert "lr: 0.0002" in text and "out_dir: runs/x" in text
+    assert main(["pretrain", "--config", f, "optim.lrr=1"]) == 2
+    err = capsys.readouterr().err
+    assert "grbo pretrain: error:" in err and "pretrain_nano.yaml" in err and "optim.lrr" in err

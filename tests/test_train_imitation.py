@@ -137,3 +137,29 @@ def test_warmup_cosine_schedule_numbers():
     assert [f(s) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
     assert f(9) == pytest.approx(0.01 + 0.99 * 0.5)  # half-way through the cosine
     assert f(14) == pytest.approx(0.01) and f(100) == pytest.approx(0.01)
+
+
+# Nano's widths (hidden 64, 4 x 8 heads) with fewer layers, Fourier bands and neighbours, so that
+# overfitting fits in about a minute on one shared CPU core; no dropout, no label smoothing.
+OVERFIT = ["model.num_map_layers=1", "model.num_agent_layers=2", "model.num_freq_bands=8",
+           "model.pl2pl_max_neighbors=16", "model.pl2a_max_neighbors=16", "model.a2a_max_neighbors=8",
+           "optim.lr=5e-3", "trainer.max_steps=40"]
+
+
+# Measured (CPU, seed 0): loss 4.8 -> 1.73 and accuracy 0.00 -> 0.58 over the 40 steps.
+LOSS_BOUND, ACC_BOUND = 2.0, 0.53
+
+
+@pytest.mark.slow
+def test_overfitting_four_synthetic_scenes(vocab_path, tmp_path):
+    # 4 scenes, one batch of 4 per step. Chance level is ln(128) = 4.85 nats; always predicting the
+    # most frequent (stationary) token scores about 0.45 accuracy on these scenes.
+    res = run_pretrain(_cfg(vocab_path, tmp_path / "overfit", *OVERFIT))
+    rows = _log(tmp_path / "overfit")[0]
+    loss = [float(r["train/loss"]) for r in rows]
+    acc = [float(r["train/acc"]) for r in rows]
+    assert len(loss) == 40 and res.global_step == 40
+    assert loss[0] > 4.5  # starts near chance
+    assert min(loss[-5:]) < LOSS_BOUND, loss
+    assert max(acc[-5:]) > ACC_BOUND, acc
+    assert (res.out_dir / "policy.pt").is_file()

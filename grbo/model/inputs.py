@@ -69,6 +69,15 @@ class PolicyInputs:
         per_slot = ("token", "valid", "pose", "gt_pose", "gt_valid")
         return dataclasses.replace(self, **{k: getattr(self, k)[:, :, :n] for k in per_slot})
 
+    def take_agents(self, idx: Tensor) -> PolicyInputs:
+        """Agents ``idx`` [B, A'] (int64 per scene) of every scene, in that order."""
+        def take(name: str, t: Tensor) -> Tensor:
+            if name.startswith("map_") or name == "origin":
+                return t
+            i = idx.reshape(*idx.shape, *([1] * (t.dim() - 2))).expand(*idx.shape, *t.shape[2:])
+            return t.gather(1, i)
+        return PolicyInputs(**{f.name: take(f.name, getattr(self, f.name)) for f in fields(self)})
+
     def _map(self, fn: Any) -> PolicyInputs:
         return PolicyInputs(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
 
@@ -150,7 +159,8 @@ def build_inputs(scn: Scenario, vocab: Any, tokens: Any = None, *, goal: Tensor 
     map_pose = base.to_working(torch.cat([mp.xy, mp.heading.unsqueeze(-1)], -1))
     return dataclasses.replace(
         base, pose=base.to_working(tok.pose), gt_pose=base.to_working(tok.gt_pose),
-        valid=tok.valid & scn.agents.mask.unsqueeze(-1),
+        # as CAT-K: only agents valid at step 10 exist for the model (reference 1.1)
+        valid=tok.valid & base.sim_mask.unsqueeze(-1),
         kind=scn.agents.kind.clamp(0, int(AgentKind.OTHER)),
         goal=base.to_working(torch.cat([goal, zero], -1))[..., :2], goal_valid=goal_valid,
         map_xy=map_pose[..., :2], map_heading=map_pose[..., 2])

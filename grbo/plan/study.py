@@ -275,6 +275,10 @@ def run_closed_loop_study(checkpoint: str | Path | None = None, *, policy: Any =
         policy, _vocab, meta = load_policy(checkpoint, device)
     if hasattr(policy, "eval"):
         policy.eval()
+    model_cfg = getattr(policy, "cfg", None)
+    if model_cfg is not None and not getattr(model_cfg, "use_goal", True):
+        log("plan/ warning: the policy has no goal input (ModelConfig.use_goal=False); the ego plans "
+            "without its goal (train with configs/experiment/pretrain_goal_nano.yaml)")
     scenes = list(scenes or []) + load_study_scenes(data, scene_list, synthetic, synthetic_seed, max_per_type)
     if not scenes:
         raise ConfigError(f"run_closed_loop_study: no unprotected straight / right-turn scenes in data={data!r} "
@@ -292,7 +296,8 @@ def run_closed_loop_study(checkpoint: str | Path | None = None, *, policy: Any =
     config = {**cfg.to_dict(), "checkpoint": str(checkpoint) if checkpoint else None, "data": data,
               "scene_list": str(scene_list) if scene_list else None, "synthetic": synthetic,
               "synthetic_seed": synthetic_seed, "device": device, "torch_threads": torch.get_num_threads(),
-              "wall_s": round(time.perf_counter() - t0, 1), "model": _jsonable(meta.get("model_config"))}
+              "wall_s": round(time.perf_counter() - t0, 1), "model": _jsonable(model_cfg),
+              "checkpoint_meta": _jsonable({k: v for k, v in meta.items() if isinstance(v, (str, int, float))})}
     return write_outputs(out, rows, config, kept, scenes, cfg.gif_stride)
 
 

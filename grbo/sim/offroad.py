@@ -110,8 +110,17 @@ def signed_distance_to_road_edges(points: Tensor, edges: RoadEdges) -> Tensor:
     q = points.reshape(-1, 3).float()
     stretch = torch.tensor([1.0, 1.0, Z_STRETCH], device=q.device)
 
+    sx, sy, sz = edges.start.unbind(-1)
+    vx, vy, vz = (edges.end - edges.start).unbind(-1)
+    den = vx * vx + vy * vy
+
     def dist3(qb: Tensor, seg: Tensor) -> Tensor:
-        return _segment_terms(qb[:, None], edges.start[seg], edges.end[seg])[1]
+        # Same arithmetic as _segment_terms, component-wise (no size-3 reductions).
+        ux, uy, uz = qb[:, 0:1] - sx[seg], qb[:, 1:2] - sy[seg], qb[:, 2:3] - sz[seg]
+        a, b, c, dd = vx[seg], vy[seg], vz[seg], den[seg]
+        t = torch.where(dd != 0, (ux * a + uy * b) / torch.where(dd != 0, dd, 1.0), 0.0).clamp(0.0, 1.0)
+        wx, wy, wz = ux - a * t, uy - b * t, (uz - c * t) * Z_STRETCH
+        return torch.sqrt(wx * wx + wy * wy + wz * wz)
 
     best = nearest_segment(q, q * stretch, edges.index, dist3)
     t, _, d2 = _segment_terms(q, edges.start[best], edges.end[best])

@@ -35,7 +35,7 @@ def build_chunks(bound_points: Tensor, valid: Tensor) -> ChunkIndex:
     (e.g. both endpoints); valid [S]. Invalid segments do not enlarge the spheres."""
     s, p, d = bound_points.shape
     pts = bound_points.double()
-    origin = pts[valid].reshape(-1, d).mean(0) if bool(valid.any()) else pts.new_zeros(d)
+    origin = pts[valid].reshape(-1, d).mean(0).float().double() if bool(valid.any()) else pts.new_zeros(d)
     pad = (-s) % CHUNK
     pts = torch.cat([pts - origin, pts.new_zeros(pad, p, d)], 0).reshape(-1, CHUNK * p, d)
     ok = torch.cat([valid, valid.new_zeros(pad)]).reshape(-1, CHUNK, 1).expand(-1, CHUNK, p)
@@ -45,14 +45,14 @@ def build_chunks(bound_points: Tensor, valid: Tensor) -> ChunkIndex:
     dist = torch.linalg.vector_norm(pts - centre[:, None], dim=-1).masked_fill(~ok, 0.0)
     radius = dist.amax(1).masked_fill(~ok.any(1), float("-inf"))  # empty chunk: lb = inf
     centre = centre.masked_fill(~ok.any(1)[:, None], 0.0)
-    return ChunkIndex(origin, centre.float(), (radius * (1 + 1e-6) + 1e-4).float(), s)
+    return ChunkIndex(origin.float(), centre.float(), (radius * (1 + 1e-6) + 1e-3).float(), s)
 
 
 DistFn = Callable[[Tensor, Tensor], Tensor]  # (query [Q, D'], segment ids [Q, M]) -> [Q, M]
 
 
 def nearest_segment(query: Tensor, bound_query: Tensor, index: ChunkIndex, dist_fn: DistFn,
-                    k: int = 6, block: int = 8192) -> Tensor:
+                    k: int = 8, block: int = 2048) -> Tensor:
     """Argmin over all segments of ``dist_fn`` for each query (first index on ties).
 
     query [Q, D'] is passed to ``dist_fn``; bound_query [Q, D] lives in the space of the chunk
@@ -70,8 +70,8 @@ def nearest_segment(query: Tensor, bound_query: Tensor, index: ChunkIndex, dist_
 def _nearest_block(query: Tensor, bq: Tensor, index: ChunkIndex, dist_fn: DistFn, k: int) -> Tensor:
     dev = query.device
     c = index.centre.shape[0]
-    q = (bq.double() - index.origin.to(dev)).float()
-    lb = (torch.cdist(q, index.centre.to(dev)) - index.radius.to(dev)).clamp(min=0)  # [Q, C]
+    q = bq - index.origin.to(dev)  # float32; the radii carry 1 mm of slack for its rounding
+    lb = torch.cdist(q, index.centre.to(dev)) - index.radius.to(dev)  # [Q, C] lower bounds (may be < 0)
     kk = min(k, c)
     vals, chunks = torch.topk(lb, min(kk + 1, c), dim=1, largest=False)
     best, best_val = _search(query, chunks[:, :kk], index, dist_fn)

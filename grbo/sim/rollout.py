@@ -12,7 +12,9 @@ knows nothing of the model beyond this duck-typed protocol of the policy:
   ``policy.step(cache, token [B*G, A], pose [B*G, A, 3], valid [B*G, A]) -> logits``.
 
 Sampled tokens advance each agent by the token's motion from its current (tokenized) pose;
-agents not valid at step 10 stay put with ``token_valid`` False (WOSAC: no spawning).
+agents not valid at step 10 stay put with ``token_valid`` False (WOSAC: no spawning). Agents
+that can influence nothing (not simulated and no valid history slot) are left out of decoding
+altogether, so a scene's cost grows with its relevant agents, not with its padded width.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from grbo.constants import CANONICAL_BOX, NUM_FUTURE_TOKENS, NUM_HISTORY_SLOTS, NUM_TOKEN_TYPES
+from grbo.constants import CANONICAL_BOX, NUM_FUTURE_TOKENS, NUM_HISTORY_SLOTS, NUM_TOKEN_TYPES, STEPS_PER_TOKEN
 from grbo.data.scenario import Scenario
 from grbo.geometry import rotate, wrap_angle
 from grbo.sampling.base import Sampler, StepContext, bind
@@ -80,11 +82,21 @@ class RolloutEngine:
                 raise ValueError("rollout: give scn or inputs")
             inputs = policy.prepare(scn)
         fn = bind(sampler, **sampler_kw)
+        g = group_size
+        tgt, tgt_valid = self._targets(inputs, g, target, target_valid)
+        idx = _relevant_agents(inputs)  # [B, A'] agents that can matter; the rest stay put
+        sub = inputs.take_agents(idx)
+        rows = idx.repeat_interleave(g, 0)  # [B*G, A']
+        if tgt is not None:
+            tgt, tgt_valid = _take(tgt, rows), _take(tgt_valid, rows)
         with torch.set_grad_enabled(self.with_grad):
-            out = self._unroll(policy, inputs, fn, group_size, gen, *self._targets(inputs, group_size, target,
-                                                                                   target_valid), map_enc)
-        return Rollout(**out, group_size=group_size, inputs=inputs,
-                       scn=scn.repeat_interleave(group_size) if scn is not None else None)
+            out = self._unroll(policy, sub, fn, g, gen, tgt, tgt_valid, map_enc)
+        full = _static_outputs(inputs, g, self.num_steps, out)
+        for key, val in out.items():
+            if val is not None:
+                full[key] = _put(full[key], rows, val)
+        full["pose"], full["traj"] = inputs.to_scene(full["pose_work"]), inputs.to_scene(full.pop("traj_work"))
+        return Rollout(**full, group_size=g, inputs=inputs, scn=scn.repeat_interleave(g) if scn is not None else None)
 
     def _targets(self, inp: Any, g: int, target: Tensor | str | None,
                  valid: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
@@ -138,13 +150,48 @@ class RolloutEngine:
                 rec["logits"].append(logits)
             if s + 1 < self.num_steps:
                 logits = policy.step(cache, ids, pose, active)
-        pose_work = torch.stack(rec["pose_work"], 2)
-        traj_work = torch.cat(rec["traj"], 2)
         return dict(tokens=torch.stack(rec["tokens"], 2), logp=torch.stack(rec["logp"], 2),
                     entropy=torch.stack(rec["entropy"], 2),
                     token_valid=active.unsqueeze(-1).expand(-1, -1, self.num_steps).clone(),
-                    pose=inp.to_scene(pose_work), traj=inp.to_scene(traj_work), pose_work=pose_work,
+                    pose_work=torch.stack(rec["pose_work"], 2), traj_work=torch.cat(rec["traj"], 2),
                     logits=torch.stack(rec["logits"], 2) if self.keep_logits else None)
+
+
+def _relevant_agents(inp: Any) -> Tensor:
+    """[B, A'] indices of the agents that are simulated or have a valid history slot (only they
+    can influence anything), first in their original order, padded with other agents."""
+    rel = (inp.sim_mask | inp.valid[:, :, :NUM_HISTORY_SLOTS].any(-1)) & inp.agent_mask
+    n = max(1, int(rel.sum(1).max()))
+    order = torch.argsort((~rel).to(torch.int8), dim=1, stable=True)
+    return order[:, :n]
+
+
+def _take(t: Tensor, rows: Tensor) -> Tensor:
+    """t [N, A, ...] -> [N, A', ...] at agent indices rows [N, A']."""
+    i = rows.reshape(*rows.shape, *([1] * (t.dim() - 2))).expand(*rows.shape, *t.shape[2:])
+    return t.gather(1, i)
+
+
+def _put(full: Tensor, rows: Tensor, part: Tensor) -> Tensor:
+    """Scatter part [N, A', ...] into full [N, A, ...] at agent indices rows [N, A']."""
+    i = rows.reshape(*rows.shape, *([1] * (part.dim() - 2))).expand_as(part)
+    return full.scatter(1, i, part.to(full.dtype))
+
+
+def _static_outputs(inp: Any, g: int, steps: int, like: dict[str, Any]) -> dict[str, Any]:
+    """Outputs of agents left out of decoding: no tokens, standing at their step-10 pose."""
+    n, a = inp.num_scenes * g, inp.num_agents
+    pose = inp.pose[:, :, NUM_HISTORY_SLOTS - 1].repeat_interleave(g, 0)  # [N, A, 3]
+    tok = like["tokens"]
+    out: dict[str, Any] = dict(
+        tokens=tok.new_zeros(n, a, steps), logp=like["logp"].new_zeros(n, a, steps),
+        entropy=like["entropy"].new_zeros(n, a, steps),
+        token_valid=torch.zeros(n, a, steps, dtype=torch.bool, device=tok.device),
+        pose_work=pose.unsqueeze(2).expand(-1, -1, steps, -1).contiguous(),
+        traj_work=pose.unsqueeze(2).expand(-1, -1, steps * STEPS_PER_TOKEN, -1).contiguous(), logits=None)
+    if like.get("logits") is not None:
+        out["logits"] = like["logits"].new_zeros(n, a, steps, like["logits"].shape[-1])
+    return out
 
 
 def advance(pose: Tensor, ttype: Tensor, token: Tensor, traj: Tensor) -> Tensor:

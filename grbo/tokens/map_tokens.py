@@ -91,21 +91,29 @@ def _isin(x: Tensor, values: tuple) -> Tensor:
     return torch.isin(x, torch.tensor([int(v) for v in values], device=x.device))
 
 
-def polygon_to_polyline(vertices: Tensor) -> Tensor:
-    """Crosswalk-like polygon [n, 2] -> polyline [m, 2]: of 4 roughly evenly spaced vertices, the two
-    longer opposite edges, each resampled at 1 m, run forward then back (edge 1, then edge 2)."""
-    n = vertices.shape[0]
-    q = vertices[(torch.arange(4, device=vertices.device) * n) // 4]
-    edge_len = (q.roll(-1, 0) - q).norm(dim=-1)  # edges q0q1, q1q2, q2q3, q3q0
-    a = 0 if edge_len[0] + edge_len[2] >= edge_len[1] + edge_len[3] else 1
-    parts = []
-    for i in (a, a + 2):
-        p0, p1 = q[i % 4], q[(i + 1) % 4]
-        m = max(2, int(torch.ceil(edge_len[i % 4] / POLYGON_STEP)) + 1)
-        w = torch.linspace(0, 1, m, device=vertices.device).unsqueeze(-1)
-        fwd = p0 + w * (p1 - p0)
-        parts += [fwd, fwd.flip(0)]
-    return torch.cat(parts)
+def polygons_to_polylines(points: Tensor, start: Tensor, length: Tensor) -> tuple[Tensor, Tensor]:
+    """Crosswalk-like polygons -> polylines, all at once: of 4 roughly evenly spaced vertices, the two
+    longer opposite edges, each resampled at 1 m and run forward then back (edge 1, then edge 2).
+
+    points [M, 2] (all polygons' vertices), start [G], length [G] (>= 3) -> (polyline points [N, 2],
+    polygon row in 0 .. G-1 of each point [N])."""
+    dev = points.device
+    corner = start[:, None] + (torch.arange(4, device=dev) * length[:, None]).div(4, rounding_mode="floor")
+    q = points[corner]  # [G, 4, 2]
+    edge = q.roll(-1, 1) - q  # edges q0q1, q1q2, q2q3, q3q0
+    edge_len = edge.norm(dim=-1)  # [G, 4]
+    first = (edge_len[:, 1] + edge_len[:, 3] > edge_len[:, 0] + edge_len[:, 2]).long()  # 0 or 1
+    sel = torch.stack([first, first + 2], 1)  # [G, 2] the two long edges
+    p0 = q.gather(1, sel[..., None].expand(-1, -1, 2))  # [G, 2, 2]
+    d = edge.gather(1, sel[..., None].expand(-1, -1, 2))
+    m = (torch.ceil(edge_len.gather(1, sel) / POLYGON_STEP).long() + 1).clamp(min=2)  # [G, 2] points per edge
+    runs = m.repeat_interleave(2, 1).flatten()  # runs (polygon, edge, forward / back) in order
+    run_id = torch.repeat_interleave(torch.arange(len(runs), device=dev), runs)
+    k = torch.arange(len(run_id), device=dev) - (torch.cumsum(runs, 0) - runs)[run_id]
+    w = k.to(points.dtype) / (runs[run_id] - 1).to(points.dtype)
+    w = torch.where(run_id % 2 == 1, 1.0 - w, w)  # odd runs travel back
+    poly, e = run_id // 4, (run_id // 2) % 2
+    return p0[poly, e] + w[:, None] * d[poly, e], poly
 
 
 def _features(scn: Scenario, b: int) -> tuple[Tensor, Tensor]:
@@ -117,14 +125,9 @@ def _features(scn: Scenario, b: int) -> tuple[Tensor, Tensor]:
     is_poly = _isin(mp.kind[b], _POLYGON_KINDS)
     ok = mp.point_valid[b] & (owner >= 0)
     ok &= keep_p[owner.clamp(min=0)] & ~is_poly[owner.clamp(min=0)]
-    xs, ids = [pts[ok]], [owner[ok]]
-    for p in torch.nonzero(keep_p & is_poly).flatten().tolist():
-        s, n = int(mp.start[b, p]), int(mp.length[b, p])
-        if n >= 3:
-            line = polygon_to_polyline(pts[s:s + n])
-            xs.append(line)
-            ids.append(torch.full((len(line),), p, dtype=torch.long, device=pts.device))
-    x, i = torch.cat(xs), torch.cat(ids)
+    polys = torch.nonzero(keep_p & is_poly & (mp.length[b] >= 3)).flatten()
+    line, row = polygons_to_polylines(pts, mp.start[b, polys], mp.length[b, polys])
+    x, i = torch.cat([pts[ok], line]), torch.cat([owner[ok], polys[row]])
     order = torch.sort(i, stable=True).indices  # contiguous per feature, original order inside
     x, i = x[order], i[order]
     last = torch.ones_like(i, dtype=torch.bool)

@@ -23,7 +23,7 @@ from grbo.geometry import box_corners, to_local, to_scene, wrap_angle
 from grbo.tokens.vocab import MotionVocab, token_type
 
 FLIP_THRESHOLD = 1.5  # rad; SMART original used 1.0
-_CHUNK_ELEMS = 1 << 23  # rows x K x 4 corners per chunk of the matching cost (~32 MB float32)
+_CHUNK_ELEMS = 1 << 20  # rows x K x 4 corners per chunk of the matching cost (4 MB float32: stays in cache)
 
 
 @dataclass(frozen=True)
@@ -199,10 +199,11 @@ def tokenize_tracks(tracks: PreparedTracks, ttype: Tensor, vocab: MotionVocab) -
     for s in range(NUM_TOKEN_SLOTS):
         t = STEPS_PER_TOKEN * (s + 1)
         ok = tracks.valid[:, :, t - STEPS_PER_TOKEN] & tracks.valid[:, :, t]
-        tok = best_token(prev, gt[:, :, t], ttype, vocab)
+        tok = torch.zeros_like(ttype)
+        tok[ok] = best_token(prev[ok], gt[:, :, t][ok], ttype[ok], vocab)  # only where matched
         end = detokenize(prev, tok, ttype, vocab)[..., -1, :]
         prev = torch.where(ok.unsqueeze(-1), end, gt[:, :, t])
-        tokens.append(torch.where(ok, tok, torch.zeros_like(tok)))
+        tokens.append(tok)
         valids.append(ok)
         poses.append(prev)
     idx = torch.arange(STEPS_PER_TOKEN, tracks.valid.shape[-1], STEPS_PER_TOKEN, device=gt.device)

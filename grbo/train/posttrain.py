@@ -127,8 +127,8 @@ class _Run:
         if isinstance(init, (str, Path)):
             from grbo.model.checkpoint import load_policy
 
-            self.policy, self.vocab, self.init_meta = load_policy(str(init), self.device)
-            self.init_meta = {"path": str(init), **dict(self.init_meta or {})}
+            self.policy, self.vocab, extra = load_policy(str(init), self.device)
+            self.init_meta = {"path": str(init), "extra_keys": sorted(str(k) for k in (extra or {}))}
         else:  # an in-memory (policy, vocab) pair, e.g. from a test or a pipeline
             policy, vocab = init
             self.policy, self.vocab, self.init_meta = copy.deepcopy(policy).to(self.device), vocab, {}
@@ -249,6 +249,7 @@ def run_iteration(run: _Run) -> list[dict[str, float]]:
     from grbo.data.scenario import collate
 
     cfg, method = run.cfg, run.method
+    torch.manual_seed((cfg.seed * 1_000_003 + run.iteration) % (2 ** 63))  # dropout etc.: resumable
     epoch, positions = iteration_scenes(run.iteration, len(run.scenes), cfg.effective_batch, cfg.seed)
     t0 = time.perf_counter()
     batches, rollout_parts = [], []
@@ -273,9 +274,9 @@ def run_iteration(run: _Run) -> list[dict[str, float]]:
             if not torch.isfinite(loss):
                 raise NonFiniteError(
                     f"optimiser step {run.step} (iteration {run.iteration}, micro-batch {m}): loss is "
-                    f"{float(loss)}; stopping. Last good state: {run.run_dir / 'checkpoints' / 'last.pt'}")
+                    f"{float(loss.detach())}; stopping. Last good state: {run.run_dir / 'checkpoints' / 'last.pt'}")
             (loss * (weight / total_weight)).backward()
-            loss_parts.append(({"train/loss": float(loss), **stats}, weight))
+            loss_parts.append(({"train/loss": float(loss.detach()), **stats}, weight))
         grad_norm = _clip_and_check(run)
         lr = run.opt.param_groups[0]["lr"]
         run.opt.step()

@@ -10,7 +10,7 @@ from grbo.data.synth.roads import LANE_WIDTH, LEFT, Network, signal_states
 from grbo.data.synth.routes import CROSSING, SIDEWALK, VEHICLE, Routes
 from grbo.data.synth.traffic import DT, Pool
 
-MOVE_WEIGHT = np.array([0.5, 0.27, 0.23])  # straight, left, right
+MOVE_WEIGHT = np.array([0.45, 0.3, 0.25])  # straight, left, right
 
 
 def _arrivals(rate: float, horizon: float, rng: np.random.Generator, min_gap: float) -> np.ndarray:
@@ -38,7 +38,7 @@ def sample_pool(net: Network, routes: Routes, total_steps: int, rng: np.random.G
                 density: float = 1.0, cyclist_prob: float = 0.07) -> Pool:
     """Vehicles/cyclists per entry lane, pedestrians per crosswalk and sidewalk, parked cars."""
     horizon = total_steps * DT
-    rho = density * rng.uniform(0.75, 1.4)
+    rho = density * rng.uniform(0.85, 1.4)
     rows: list[tuple[int, int, int, float, float]] = []  # (kind, route, step, s_init, v_init)
     for a in net.arms:
         for lanes in a.in_lanes:

@@ -122,13 +122,15 @@ def _conflicts(r: Routes) -> None:
     idx = [np.flatnonzero(np.isfinite(r.elem_s0[i]) & (np.arange(r.pts.shape[1]) * STEP >= r.elem_s0[i])
                           & (np.arange(r.pts.shape[1]) * STEP <= r.elem_s1[i]))
            for i in range(len(r.length))]
+    idx = [i_[::2] for i_ in idx]  # 1 m spacing is enough to locate conflicts
     has = [i for i in range(len(idx)) if len(idx[i])]
     pts = np.concatenate([r.pts[i, idx[i]] for i in has])
     owner = np.concatenate([np.full(len(idx[i]), i) for i in has])
-    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    pts = pts.astype(np.float32)
+    dist2 = (pts[:, None, 0] - pts[None, :, 0]) ** 2 + (pts[:, None, 1] - pts[None, :, 1]) ** 2
     veh = r.kind[owner] == VEHICLE
     thr = np.where(veh[:, None] & veh[None], 2.6, 3.2)
-    close = dist < thr
+    close = dist2 < thr * thr
     starts = np.concatenate([[0], np.cumsum([len(idx[i]) for i in has])[:-1]])
     s_pt = np.concatenate([idx[i] for i in has]) * STEP
     hit = np.logical_or.reduceat(close, starts, axis=1)  # [points, elements]

@@ -1,0 +1,205 @@
+"""Rollout-engine benchmark: agent-token-steps/s for 32 rollouts x 16 token steps with 16, 64 and
+128 agents (SMART-nano, random weights: speed does not depend on training), the speed-up of the
+KV cache over recomputing every step's prefix, peak memory, and where the time goes.
+
+    .venv/bin/python benchmarks/bench_rollout.py --out benchmarks/results [--threads 2] [--quick]
+
+Scenes: a real WOMD scene's map and agents (``../shared/data/womd``) with its simulated agents
+copied (shifted 3-8 m) or cut to reach 16 / 64 / 128 agents; a synthetic map if the data is
+absent. Each configuration runs in a fresh subprocess so that its peak RSS is its own.
+Reference (CAT-K, same CPU, 2 threads): about 1,200 agent-token-steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import os
+import pstats
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+CATK_RATE = 1200.0  # agent-token-steps/s, reference measurement on this machine
+SCENE = "smart_1c83f56236e33b4.tfrecord"  # 58 simulated agents, 3202 map segments
+
+
+def _inputs(num_agents: int, vocab):
+    from grbo.model.inputs import build_inputs
+
+    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd" / SCENE
+    if not path.is_file():
+        return _synthetic_inputs(num_agents, vocab), "synthetic"
+    from grbo.data.womd import read_scenarios
+
+    scn = next(iter(read_scenarios(path)))
+    inp = build_inputs(scn, vocab)
+    sim = torch.nonzero(inp.sim_mask[0]).flatten()
+    reps = (num_agents + len(sim) - 1) // len(sim)
+    idx = sim.repeat(reps)[:num_agents]
+    out = inp.take_agents(idx.unsqueeze(0))
+    gen = torch.Generator().manual_seed(0)
+    shift = (torch.rand(num_agents, 2, generator=gen) * 5 + 3) * (torch.arange(num_agents) >= len(sim)).unsqueeze(-1)
+    import dataclasses
+
+    return dataclasses.replace(out, pose=out.pose + torch.cat([shift, torch.zeros(num_agents, 1)], -1)[None, :, None],
+                               agent_mask=torch.ones_like(out.agent_mask)), f"{SCENE} (agents copied/cut)"
+
+
+def _synthetic_inputs(num_agents: int, vocab):
+    import math
+
+    from grbo.constants import NUM_TOKEN_SLOTS
+    from grbo.model.inputs import PolicyInputs
+    from grbo.sim.rollout import advance
+
+    g = torch.Generator().manual_seed(0)
+    a, s = num_agents, 3000
+    ttype = torch.zeros(1, a, dtype=torch.long)
+    token = torch.randint(0, vocab.size, (1, a, NUM_TOKEN_SLOTS), generator=g)
+    pose = torch.cat([(torch.rand(1, a, 2, generator=g) - 0.5) * 120, torch.rand(1, a, 1, generator=g) * math.pi], -1)
+    poses = []
+    for i in range(NUM_TOKEN_SLOTS):
+        pose = advance(pose, ttype, token[:, :, i], vocab.traj)[..., -1, :]
+        poses.append(pose)
+    pose = torch.stack(poses, 2)
+    ones = torch.ones(1, a, dtype=torch.bool)
+    return PolicyInputs(
+        token=token, valid=torch.ones(1, a, NUM_TOKEN_SLOTS, dtype=torch.bool), pose=pose, gt_pose=pose,
+        gt_valid=torch.ones(1, a, NUM_TOKEN_SLOTS, dtype=torch.bool), ttype=ttype, kind=ttype.clone(),
+        size=torch.tensor([4.5, 2.0, 1.6]).expand(1, a, 3), agent_mask=ones, sim_mask=ones, goal=pose[:, :, -1, :2],
+        goal_valid=ones, map_xy=(torch.rand(1, s, 2, generator=g) - 0.5) * 160, map_heading=torch.rand(1, s, generator=g),
+        map_shape=torch.zeros(1, s, 11, 2), map_point_type=torch.zeros(1, s, dtype=torch.long),
+        map_polygon=torch.zeros(1, s, dtype=torch.long), map_light=torch.zeros(1, s, dtype=torch.long),
+        map_valid=torch.ones(1, s, dtype=torch.bool), origin=torch.zeros(1, 3))
+
+
+def _uncached_rollout(policy, inp, group_size: int, gen, k: int) -> None:
+    """Baseline without a KV cache: every step re-runs the teacher-forced decoder over the whole
+    prefix (map still encoded once)."""
+    import dataclasses
+
+    from grbo.sampling.top_k import top_k
+    from grbo.sim.rollout import advance
+
+    full = inp.repeat_interleave(group_size)
+    map_enc = policy.encode_map(inp)
+    token, pose = full.token.clone(), full.pose.clone()
+    for s in range(2, 18):
+        cur = dataclasses.replace(full, token=token, pose=pose).slots(s)
+        logits = policy(cur, map_enc)[:, :, -1]
+        ids = top_k(logits.reshape(-1, logits.shape[-1]), None, gen, k=k).reshape(logits.shape[:2])
+        token[:, :, s] = ids
+        pose[:, :, s] = advance(pose[:, :, s - 1], full.ttype, ids, policy.vocab.traj)[..., -1, :]
+
+
+def run_one(num_agents: int, rollouts: int, mode: str, threads: int) -> dict:
+    """One configuration in this process -> timings and peak RSS."""
+    torch.set_num_threads(threads)
+    from grbo.model.config import ModelConfig
+    from grbo.model.policy import SmartPolicy
+    from grbo.sim.rollout import RolloutEngine
+    from grbo.tokens.vocab import MotionVocab
+
+    vocab = MotionVocab.default()
+    torch.manual_seed(0)
+    policy = SmartPolicy(ModelConfig.preset("nano"), vocab).eval()
+    inp, source = _inputs(num_agents, vocab)
+    gen = torch.Generator().manual_seed(0)
+    engine = RolloutEngine()
+    with torch.no_grad():
+        engine.rollout(policy, None, "top_k", 1, inputs=inp, gen=gen, k=48)  # warm-up
+        prof = cProfile.Profile(timer=time.process_time) if mode == "profile" else None
+        wall, cpu = time.perf_counter(), time.process_time()
+        if prof:
+            prof.enable()
+        if mode == "uncached":
+            _uncached_rollout(policy, inp, rollouts, gen, 48)
+        else:
+            engine.rollout(policy, None, "top_k", rollouts, inputs=inp, gen=gen, k=48)
+        if prof:
+            prof.disable()
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    steps = rollouts * num_agents * 16
+    out = {"agents": num_agents, "rollouts": rollouts, "mode": mode, "threads": threads, "scene": source,
+           "map_segments": int(inp.map_valid.sum()), "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
+           "agent_token_steps_per_s": round(steps / wall, 1),
+           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    if prof:
+        out["time_share"] = _shares(prof, cpu)
+    return out
+
+
+def _shares(prof: cProfile.Profile, total: float) -> dict[str, float]:
+    """Share of CPU time in the main parts of a decoding step."""
+    stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+    parts = {"fourier_edge_embeddings": ("embed.py", "forward"), "attention_layers": ("attention.py", "forward"),
+             "neighbour_search": ("attention.py", "radius_neighbors"), "gathers": ("attention.py", "gather_rows"),
+             "sampling": ("top_k.py", "top_k"), "map_encoder": ("policy.py", "encode_map")}
+    out = {}
+    for name, (file, func) in parts.items():
+        cum = sum(v[3] for k, v in stats.items() if k[0].endswith(file) and k[2] == func)
+        out[name] = round(cum / total, 3)
+    return out
+
+
+def _subprocess(args: list[str]) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS=args[args.index("--threads") + 1])
+    res = subprocess.run([sys.executable, __file__, "--one", *args], capture_output=True, text=True, env=env,
+                         check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--quick", action="store_true", help="8 rollouts instead of 32")
+    ap.add_argument("--one", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--agents", type=int, default=64, help=argparse.SUPPRESS)
+    ap.add_argument("--rollouts", type=int, default=32, help=argparse.SUPPRESS)
+    ap.add_argument("--mode", default="cached", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.one:
+        print(json.dumps(run_one(args.agents, args.rollouts, args.mode, args.threads)))
+        return
+    g = 8 if args.quick else 32
+    t = str(args.threads)
+    runs = [_subprocess(["--agents", str(a), "--rollouts", str(g), "--mode", "cached", "--threads", t])
+            for a in (16, 64, 128)]
+    kv_cached = _subprocess(["--agents", "64", "--rollouts", "4", "--mode", "cached", "--threads", t])
+    kv_uncached = _subprocess(["--agents", "64", "--rollouts", "4", "--mode", "uncached", "--threads", t])
+    profile = _subprocess(["--agents", "64", "--rollouts", "8", "--mode", "profile", "--threads", t])
+    result = {
+        "model": "nano (random weights)", "torch_threads": args.threads, "load_average": os.getloadavg(),
+        "device": "cpu", "gpu": "none lent to this task", "catk_reference_agent_token_steps_per_s": CATK_RATE,
+        "rollout": runs,
+        "speedup_vs_catk": {r["agents"]: round(r["agent_token_steps_per_s"] / CATK_RATE, 2) for r in runs},
+        "kv_cache": {"cached_wall_s": kv_cached["wall_s"], "uncached_wall_s": kv_uncached["wall_s"],
+                     "speedup": round(kv_uncached["wall_s"] / kv_cached["wall_s"], 2),
+                     "setting": "64 agents, 4 rollouts, 16 steps; uncached = teacher-forced prefix each step"},
+        "time_share_64_agents": profile["time_share"],
+    }
+    out = Path(args.out)
+    from grbo.fsutil import atomic_write_json, atomic_write_text
+
+    atomic_write_json(out / "bench_rollout.json", result)
+    lines = ["# bench_rollout", "", f"nano, {args.threads} torch threads, load average {result['load_average']}", "",
+             "| agents | rollouts | wall s | cpu s | agent-token-steps/s | x CAT-K | peak RSS MB |", "|---|---|---|---|---|---|---|"]
+    for r in runs:
+        lines.append(f"| {r['agents']} | {r['rollouts']} | {r['wall_s']} | {r['cpu_s']} | "
+                     f"{r['agent_token_steps_per_s']} | {result['speedup_vs_catk'][r['agents']]} | {r['peak_rss_mb']} |")
+    kv = result["kv_cache"]
+    lines += ["", f"KV cache: {kv['cached_wall_s']} s cached vs {kv['uncached_wall_s']} s recomputed "
+              f"({kv['speedup']}x; {kv['setting']})", "", f"time shares (64 agents): {result['time_share_64_agents']}"]
+    atomic_write_text(out / "bench_rollout.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""End-to-end runs: ``grbo demo`` and ``grbo reproduce`` (stages, profiles, reports)."""

@@ -1,0 +1,154 @@
+"""The whole story in stages: generate scenes, pre-train, post-train, evaluate, report.
+
+``grbo demo`` (quick profile) and ``grbo reproduce --profile small`` (the paper's tables at small
+scale) run the same stages. Every stage writes ``OUT/stages/<name>.json`` when it is done and is
+skipped on a re-run, so a killed run resumes per stage (training stages also resume inside).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from grbo.fsutil import atomic_write_json
+
+METHOD_ORDER = ("imitation", "catk", "reinforce", "grbo", "catk+grbo")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Sizes of one pipeline run. Configs are YAML files under ``configs/``, relative to the repo
+    or absolute; ``*_overrides`` are dotted ``key=value`` diffs applied on top."""
+
+    name: str
+    train_scenes: int
+    val_scenes: int
+    train_seed: int = 0
+    val_seed: int = 1000
+    pretrain_overrides: tuple[str, ...] = ()
+    posttrain_overrides: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    methods: tuple[str, ...] = ("grbo",)
+    rollouts: int = 32
+    eval_k: int = 48
+    safety_fraction: float = 0.1
+    eval_seed: int = 0
+    gif_scenes: int = 1
+
+
+def _log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+class Pipeline:
+    """Runs stages of a profile into ``out``; each stage is skipped when its marker exists."""
+
+    def __init__(self, profile: Profile, out: str | Path, real_data: str | None = None,
+                 device: str = "cpu") -> None:
+        self.p, self.out, self.real_data, self.device = profile, Path(out), real_data, device
+        (self.out / "stages").mkdir(parents=True, exist_ok=True)
+
+    # ---- stage bookkeeping ------------------------------------------------------------------
+    def stage(self, name: str, fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+        marker = self.out / "stages" / f"{name.replace('+', '_')}.json"
+        if marker.exists():
+            _log(f"stage {name}: done earlier, skipped ({marker})")
+            return json.loads(marker.read_text())
+        _log(f"stage {name}: running")
+        t0 = time.time()
+        res = fn()
+        res["seconds"] = round(time.time() - t0, 1)
+        atomic_write_json(marker, res)
+        _log(f"stage {name}: done in {res['seconds']} s")
+        return res
+
+    # ---- stages -------------------------------------------------------------------------------
+    def make_data(self) -> dict[str, Any]:
+        from grbo.data.synth import generate
+        from grbo.data.womd import write_scenarios
+
+        out = {}
+        for split, n, seed in (("train", self.p.train_scenes, self.p.train_seed),
+                               ("val", self.p.val_scenes, self.p.val_seed)):
+            path = self.out / "data" / f"{split}.tfrecord"
+            write_scenarios(path, generate(n, seed))
+            out[split] = str(path)
+        return out
+
+    def pretrain(self, data: dict[str, Any]) -> dict[str, Any]:
+        from grbo.train.config import PretrainConfig, load_config
+        from grbo.train.loop import run_pretrain
+
+        overrides = [f"data.train=[{data['train']}]", f"trainer.out_dir={self.out / 'runs' / 'imitation'}",
+                     *self.p.pretrain_overrides]
+        cfg = load_config(PretrainConfig, _config_path("configs/experiment/pipeline_pretrain.yaml"), overrides)
+        res = run_pretrain(cfg, resume=(self.out / "runs" / "imitation" / "checkpoints" / "last.ckpt").exists())
+        return {"checkpoint": str(res.policy_path), "metrics": res.metrics, "steps": res.global_step}
+
+    def posttrain(self, method: str, init: str, data: dict[str, Any]) -> dict[str, Any]:
+        from grbo.train.config import load_config
+        from grbo.train.posttrain import posttrain
+        from grbo.train.posttrain_config import PosttrainConfig
+
+        base = method.split("+")[-1]
+        run_dir = self.out / "runs" / method.replace("+", "_")
+        overrides = [f"method={base}", f"data.train=[{data['train']}]",
+                     *self.p.posttrain_overrides.get(base, ()), *self.p.posttrain_overrides.get(method, ())]
+        cfg = load_config(PosttrainConfig, _config_path(f"configs/experiment/pipeline_{base}.yaml"), overrides)
+        res = posttrain(cfg, init, run_dir, resume=(run_dir / "checkpoints" / "last.pt").exists())
+        return {"checkpoint": str(res.checkpoint), "run_dir": str(run_dir), "last": res.last_row}
+
+    def evaluate(self, method: str, checkpoint: str, split: str, data_path: str) -> dict[str, Any]:
+        from grbo.data.dataset import load_scenarios
+        from grbo.evaluation.openloop import evaluate_policy
+        from grbo.evaluation.report import write_results
+        from grbo.model.checkpoint import load_policy
+
+        policy, _, _ = load_policy(checkpoint, device=self.device)
+        scenes = load_scenarios(data_path)
+        rows = evaluate_policy(policy, scenes, rollouts=self.p.rollouts, sampler_kw={"k": self.p.eval_k,
+                               "temperature": 1.0}, seed=self.p.eval_seed, device=self.device, total=len(scenes))
+        out = self.out / "eval" / f"{method.replace('+', '_')}__{split}"
+        meta = {"name": method, "checkpoint": checkpoint, "split": split, "rollouts": self.p.rollouts,
+                "k": self.p.eval_k, "seed": self.p.eval_seed}
+        write_results(out, rows, meta, name=method)
+        return {"dir": str(out), "per_scene": rows}
+
+    # ---- the whole run ------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        from grbo.experiments.report import write_report
+
+        data = self.stage("data", self.make_data)
+        ckpts = {"imitation": self.stage("pretrain", lambda: self.pretrain(data))["checkpoint"]}
+        for m in self.p.methods:
+            init = ckpts["catk"] if m == "catk+grbo" else ckpts["imitation"]
+            ckpts[m] = self.stage(f"posttrain_{m}", lambda m=m, init=init: self.posttrain(m, init, data))["checkpoint"]
+        splits = {"val": data["val"]}
+        if self.real_data:
+            splits["real"] = self.real_data
+        evals: dict[tuple[str, str], list[dict[str, Any]]] = {}
+        for m in ckpts:
+            for split, path in splits.items():
+                res = self.stage(f"eval_{m}_{split}", lambda m=m, s=split, p=path: self.evaluate(m, ckpts[m], s, p))
+                evals[(m, split)] = res["per_scene"]
+        return self.stage("report", lambda: write_report(self.out, self.p, ckpts, evals, data))
+
+
+def _config_path(rel: str) -> Path:
+    """A config shipped in the repository (``configs/...``), found from the package location or cwd."""
+    here = Path(__file__).resolve().parents[2] / rel
+    if here.exists():
+        return here
+    cwd = Path.cwd() / rel
+    if cwd.exists():
+        return cwd
+    from grbo.errors import ConfigError
+
+    raise ConfigError(f"config {rel} not found beside the package ({here}) or in {Path.cwd()}")
+
+
+def profile_dict(p: Profile) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(p).items()}

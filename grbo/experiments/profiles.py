@@ -1,0 +1,25 @@
+"""Named pipeline profiles: ``demo`` (about 15 minutes on 2 CPU cores) and ``small`` (the paper's
+open-loop tables at small scale, an hour or more on 2 cores)."""
+
+from __future__ import annotations
+
+from grbo.errors import GrboError
+from grbo.experiments.pipeline import Profile
+
+PROFILES: dict[str, Profile] = {
+    "demo": Profile(
+        name="demo", train_scenes=40, val_scenes=10,
+        pretrain_overrides=("trainer.max_steps=400",),
+        posttrain_overrides={"grbo": ("data.subset=0.25", "epochs=2")},
+        methods=("grbo",), rollouts=32, safety_fraction=0.2),
+    "small": Profile(
+        name="small", train_scenes=240, val_scenes=40,
+        pretrain_overrides=("trainer.max_steps=2000",),
+        methods=("catk", "reinforce", "grbo", "catk+grbo"), rollouts=32, safety_fraction=0.1, gif_scenes=2),
+}
+
+
+def get_profile(name: str) -> Profile:
+    if name not in PROFILES:
+        raise GrboError(f"profile {name!r} unknown; choose one of {', '.join(PROFILES)} (or closed-loop)")
+    return PROFILES[name]
