@@ -92,7 +92,7 @@ def _uncached_rollout(policy, inp, group_size: int, gen, k: int) -> None:
     token, pose = full.token.clone(), full.pose.clone()
     for s in range(2, 18):
         cur = dataclasses.replace(full, token=token, pose=pose).slots(s)
-        logits = policy(cur, map_enc)[:, :, -1]
+        logits = policy(cur, map_enc, group_size)[:, :, -1]
         ids = top_k(logits.reshape(-1, logits.shape[-1]), None, gen, k=k).reshape(logits.shape[:2])
         token[:, :, s] = ids
         pose[:, :, s] = advance(pose[:, :, s - 1], full.ttype, ids, policy.vocab.traj)[..., -1, :]
@@ -129,6 +129,7 @@ def run_one(num_agents: int, rollouts: int, mode: str, threads: int) -> dict:
     out = {"agents": num_agents, "rollouts": rollouts, "mode": mode, "threads": threads, "scene": source,
            "map_segments": int(inp.map_valid.sum()), "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
            "agent_token_steps_per_s": round(steps / wall, 1),
+           "agent_token_steps_per_cpu_s": round(steps / cpu, 1),
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
     if prof:
         out["time_share"] = _shares(prof, cpu)

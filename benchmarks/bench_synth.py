@@ -33,19 +33,28 @@ def bench_generator(n: int, seed: int) -> tuple[dict, list]:
         for i in range(max(n // 4, 2)):
             generate_scene(seed + 1, i, control=c)
         per_control[c] = round(max(n // 4, 2) / (time.perf_counter() - t1), 2)
-    return {"scenes": n, "seconds": round(dt, 2), "scenes_per_s": round(n / dt, 2),
-            "scenes_per_s_by_control": per_control}, scenes
+    return {
+        "scenes": n,
+        "seconds": round(dt, 2),
+        "scenes_per_s": round(n / dt, 2),
+        "scenes_per_s_by_control": per_control,
+    }, scenes
 
 
 def log_stats(scenes: list) -> dict:
     counts = [int(s.agents.mask.sum()) for s in scenes]
     hit = sum(overlap_share(s)[0] for s in scenes)
     speed = np.concatenate([vehicle_speeds(s) for s in scenes])
-    return {"agents_per_scene_mean": round(float(np.mean(counts)), 1), "agents_min": min(counts),
-            "agents_max": max(counts),
-            "vehicle_speed_p10_p50_p90": [round(float(x), 2) for x in np.percentile(speed, [10, 50, 90])],
-            "near_moving_10m_share": round(float(np.mean([near_moving_share(s) for s in scenes])), 3),
-            "overlap_agents": hit, "agents": sum(counts), "overlap_share": round(hit / sum(counts), 5)}
+    return {
+        "agents_per_scene_mean": round(float(np.mean(counts)), 1),
+        "agents_min": min(counts),
+        "agents_max": max(counts),
+        "vehicle_speed_p10_p50_p90": [round(float(x), 2) for x in np.percentile(speed, [10, 50, 90])],
+        "near_moving_10m_share": round(float(np.mean([near_moving_share(s) for s in scenes])), 3),
+        "overlap_agents": hit,
+        "agents": sum(counts),
+        "overlap_share": round(hit / sum(counts), 5),
+    }
 
 
 def bench_render(scn) -> dict:
@@ -63,8 +72,11 @@ def bench_render(scn) -> dict:
         t0 = time.perf_counter()
         write_frames(frames, f"{tmp}/a.gif")
         gif = time.perf_counter() - t0
-    return {"png_frames_per_s": round(png, 2), "animation_frames_per_s": round(anim, 1),
-            "gif_encode_s_91_frames": round(gif, 2)}
+    return {
+        "png_frames_per_s": round(png, 2),
+        "animation_frames_per_s": round(anim, 1),
+        "gif_encode_s_91_frames": round(gif, 2),
+    }
 
 
 def main() -> None:

@@ -46,7 +46,7 @@ def _vocab(data: str, work: Path) -> tuple[Path, list[str]]:
 
         scenes, paths = list(generate(16, 0)), []
     path = work / "vocab.npz"
-    build_vocab(scenes, BuildConfig(size=2048)).save(path)
+    build_vocab(scenes, BuildConfig(size=2048, fill_pool=50_000)).save(path)
     return path, paths
 
 
@@ -79,7 +79,8 @@ def worker(args: argparse.Namespace) -> None:
 
     params = count_parameters(SmartPolicy(cfg.model, MotionVocab.load(args.vocab)))
     rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    res = {"model": args.worker, "parameters": params, "scenes_per_s": statistics.median(rates), "scenes_per_s_all": rates,
+    res = {"model": args.worker, "parameters": params, "scenes_per_s": statistics.median(rates),
+           "scenes_per_s_all": rates,
            "peak_rss_gb": rss_gb, "wall_s": wall, "device": "cuda" if torch.cuda.is_available() else "cpu",
            "threads": args.threads, "precision": args.precision}
     if torch.cuda.is_available():
@@ -118,7 +119,8 @@ def main() -> None:
         if proc.returncode or not line:
             raise SystemExit(f"bench worker {m} failed:\n{proc.stderr[-3000:]}")
         results.append(json.loads(line[-1][6:]))
-        print(f"{m}: {results[-1]['scenes_per_s']:.3f} scenes/s, peak RSS {results[-1]['peak_rss_gb']:.2f} GB")
+        r = results[-1]
+        print(f"{m}: {r['scenes_per_s']:.3f} scenes/s, peak RSS {r['peak_rss_gb']:.2f} GB")
     write(Path(args.out), results, args)
 
 
@@ -127,7 +129,8 @@ def write(out: Path, results: list[dict], args: argparse.Namespace) -> None:
 
     nano = next((r for r in results if r["model"] == "nano"), None)
     summary = {"benchmark": "pretrain throughput", "batch_scenes": 4, "data": args.data,
-               "steps": args.steps, "warmup": args.warmup, "machine": platform.processor() or platform.machine(),
+               "steps": args.steps, "warmup": args.warmup,
+               "machine": platform.processor() or platform.machine(),
                "catk_reference_cpu": {"nano": CATK_NANO, "tiny": CATK_TINY}, "results": results}
     if nano is not None:
         summary["nano_vs_catk"] = {"speedup": nano["scenes_per_s"] / CATK_NANO["scenes_per_s"],

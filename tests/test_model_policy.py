@@ -6,11 +6,11 @@ import dataclasses
 
 import pytest
 import torch
+from model_fixtures import permute_agents, shared_dir, small_config, synthetic_inputs, tiny_vocab
 
 from grbo.errors import ConfigError
 from grbo.model.config import ModelConfig
 from grbo.model.policy import SmartPolicy, count_parameters
-from model_fixtures import permute_agents, shared_dir, small_config, synthetic_inputs, tiny_vocab
 
 # Reference section 3.4 (computed from the CAT-K module definitions).
 REFERENCE_PARAMS = {"nano": 1_161_344, "mini": 3_433_984, "tiny": 7_001_024}

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import torch
+from model_fixtures import small_config, synthetic_inputs, tiny_vocab
 
 from grbo.model.policy import SmartPolicy
 from grbo.sampling.base import SAMPLERS, StepContext, get_sampler
 from grbo.sampling.catk import closest_among_top_k
 from grbo.sampling.top_k import top_k, top_p
 from grbo.sim.rollout import RolloutEngine
-from model_fixtures import small_config, synthetic_inputs, tiny_vocab
 
 G = 3
 
@@ -58,7 +58,7 @@ def test_teacher_forced_rescoring_reproduces_rollout_logp():
     ro = RolloutEngine().rollout(pol, None, "top_k", G, inputs=inp, gen=torch.Generator().manual_seed(3), k=8)
     tf = inp.repeat_interleave(G).with_future(ro.tokens, ro.pose_work, ro.token_valid)
     with torch.no_grad():
-        logp = torch.log_softmax(pol(tf), -1)[:, :, 1:17].gather(-1, ro.tokens.unsqueeze(-1)).squeeze(-1)
+        logp = torch.log_softmax(pol(tf, group_size=G), -1)[:, :, 1:17].gather(-1, ro.tokens.unsqueeze(-1)).squeeze(-1)
     v = ro.token_valid
     torch.testing.assert_close(logp[v], ro.logp[v], atol=1e-4, rtol=1e-4)
 
@@ -122,3 +122,15 @@ def test_catk_rollout_follows_the_log_better_than_top_k():
     err_catk = (catk.pose_work[..., :2] - gt[..., :2]).norm(dim=-1)[v].mean()
     err_free = (free.pose_work[..., :2] - gt[..., :2]).norm(dim=-1)[v].mean()
     assert err_catk < 0.5 * err_free
+
+
+def test_agents_that_cannot_matter_do_not_change_the_rollout():
+    pol, _ = _setup()
+    padded = synthetic_inputs(pol.vocab, num_scenes=2, num_agents=9, num_padded=3, seed=4)
+    real = padded.take_agents(torch.arange(6).expand(2, -1))
+    eng = RolloutEngine()
+    a = eng.rollout(pol, None, "argmax", 2, inputs=real)
+    b = eng.rollout(pol, None, "argmax", 2, inputs=padded)
+    assert torch.equal(a.tokens, b.tokens[:, :6])
+    torch.testing.assert_close(a.traj, b.traj[:, :6], atol=1e-5, rtol=0)
+    assert not b.token_valid[:, 6:].any() and a.token_valid[:, [0, 1, 3, 4, 5]].all()

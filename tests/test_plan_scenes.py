@@ -62,3 +62,17 @@ def test_select_and_round_trip_scene_list(tmp_path):
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(DataError, match="bad.json"):
         load_scene_list(tmp_path / "bad.json")
+
+
+def test_lane_boundaries_are_not_forks_but_a_diverging_lane_is():
+    xy, h = arc_path((-30.0, 0.0), 0.0, 8.0, 0.0)  # 64 m straight along y = 0
+    a = np.linspace(-100, 0, 101)
+    b = np.linspace(0, 100, 101)
+    road = [np.stack([a, 0 * a], 1), np.stack([b, 0 * b], 1)]  # two consecutive lane pieces
+    plain = scenario_from_arrays(xy[None], h[None], np.ones((1, 91), bool), lanes=road)
+    assert not classify_scene(plain).at_junction
+    fx = np.linspace(0, 30, 61)
+    fork = np.stack([fx, -0.02 * fx**2], 1)  # leaves the route slowly (1.5 m apart at x = 8.7 m)
+    forked = scenario_from_arrays(xy[None], h[None], np.ones((1, 91), bool), lanes=road + [fork])
+    info = classify_scene(forked)
+    assert info.at_junction and info.unprotected and info.scene_type == "straight"

@@ -61,3 +61,13 @@ def test_strategy_names():
 def test_cli_needs_scenes(capsys, tmp_path):
     rc = main(["plan", "--checkpoint", str(tmp_path / "x.pt"), "--out", str(tmp_path / "o")])
     assert rc == 2 and "--data PATH and/or --synthetic N" in capsys.readouterr().err
+
+
+def test_crop_keeps_agents_that_come_near_the_sdc():
+    from grbo.plan.study import crop_agents
+
+    scn = four_way_scene("straight")  # SDC, a crossing car (closest 22.3 m), a follower 15 m behind
+    assert crop_agents(scn, 1.0).agents.object_id.tolist() == [[0]]
+    assert crop_agents(scn, 16.0).agents.object_id.tolist() == [[0, 2]]
+    assert crop_agents(scn, 25.0).agents.object_id.tolist() == [[0, 1, 2]]
+    assert crop_agents(scn, 16.0).agents.is_sdc.tolist() == [[True, False]]

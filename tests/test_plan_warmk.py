@@ -74,3 +74,30 @@ def test_bad_options():
         warm_k(_logits(), _ctx(0), None, t_warm=-1)
     with pytest.raises(ConfigError, match="k=0"):
         warm_k(_logits(), _ctx(0), None, k=0)
+
+
+def test_engine_rollouts_k1_greedy_and_t_warm_0_top_k():
+    """The same properties through the rollout engine (16 token steps, 3 agents, 4 rollouts)."""
+    from _plan_helpers import ConstantVelocityPolicy
+    from grbo.plan.fixtures import four_way_scene, grid_vocab
+    from grbo.sim.rollout import RolloutEngine
+
+    pol = ConstantVelocityPolicy(grid_vocab())
+    scn = four_way_scene("straight")
+    eng = RolloutEngine()
+    plan = eng.rollout(pol, scn, "top_k", 4, gen=torch.Generator().manual_seed(0), k=8)
+    target, valid = plan.pose, torch.ones(plan.pose.shape[:-1], dtype=torch.bool)
+
+    def run(name, seed, **kw):
+        return eng.rollout(pol, scn, name, 4, gen=torch.Generator().manual_seed(seed), **kw).tokens
+
+    greedy = run("argmax", 0)
+    assert torch.equal(run("warm_k", 1, k=1, t_warm=2, target=target, target_valid=valid), greedy)
+    assert torch.equal(run("warm_k", 7, k=8, t_warm=0, target=target, target_valid=valid), run("top_k", 7, k=8))
+    # with the warm steps on, the first two steps follow the earlier rollouts' poses more closely
+    warm = eng.rollout(pol, scn, "warm_k", 4, gen=torch.Generator().manual_seed(7), k=8, t_warm=2,
+                       target=target, target_valid=valid)
+    free = eng.rollout(pol, scn, "top_k", 4, gen=torch.Generator().manual_seed(7), k=8)
+    d_warm = (warm.pose[:, :, :2, :2] - target[:, :, :2, :2]).norm(dim=-1).mean()
+    d_free = (free.pose[:, :, :2, :2] - target[:, :, :2, :2]).norm(dim=-1).mean()
+    assert float(d_warm) < 0.5 * float(d_free)

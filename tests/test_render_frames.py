@@ -24,7 +24,7 @@ def scn():
 
 
 def _rgb(hex_color: str) -> np.ndarray:
-    return np.array([int(hex_color[i:i + 2], 16) for i in (1, 3, 5)])
+    return np.array([int(hex_color[i : i + 2], 16) for i in (1, 3, 5)])
 
 
 def _share_near(img: np.ndarray, hex_color: str, tol: int = 12) -> float:

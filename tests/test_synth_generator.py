@@ -12,7 +12,13 @@ import torch
 
 from grbo.constants import CURRENT_INDEX, DT, NUM_STEPS, AgentKind, LinkKind, MapKind, SignalState
 from grbo.data.synth import CONTROLS, generate, generate_scene
-from grbo.data.synth.checks import lane_link_gaps, near_moving_share, overlap_pairs, overlap_share, vehicle_speeds
+from grbo.data.synth.checks import (
+    lane_link_gaps,
+    near_moving_share,
+    overlap_pairs,
+    overlap_share,
+    vehicle_speeds,
+)
 
 NUM_SCENES = 40
 
@@ -33,7 +39,9 @@ def test_same_seed_same_scene_and_different_seeds_differ():
         assert np.array_equal(a[k], b[k]), k
     c = _arrays(generate_scene(12))
     assert c["scenario_id"][0] != a["scenario_id"][0]
-    assert a["agents.xyz"].shape != c["agents.xyz"].shape or not np.array_equal(a["agents.xyz"], c["agents.xyz"])
+    assert a["agents.xyz"].shape != c["agents.xyz"].shape or not np.array_equal(
+        a["agents.xyz"], c["agents.xyz"]
+    )
     first = next(generate(2, seed=11))
     assert np.array_equal(_arrays(first)["agents.xyz"], a["agents.xyz"])
 
@@ -147,8 +155,9 @@ def test_lane_links_connect_lane_ends_to_starts(scenes):
         norm = m.point_dir[0].norm(dim=-1)
         assert torch.allclose(norm[multi], torch.ones_like(norm[multi]), atol=1e-4)
         links = m.links[0]
-        assert {LinkKind.SUCCESSOR, LinkKind.LEFT_NEIGHBOR, LinkKind.RIGHT_NEIGHBOR} <= set(links[:, 2].tolist()) or \
-            (links[:, 2] == LinkKind.SUCCESSOR).any()
+        assert {LinkKind.SUCCESSOR, LinkKind.LEFT_NEIGHBOR, LinkKind.RIGHT_NEIGHBOR} <= set(
+            links[:, 2].tolist()
+        ) or (links[:, 2] == LinkKind.SUCCESSOR).any()
 
 
 def test_signals_have_red_and_green_and_stop_at_lane_start():

@@ -9,7 +9,13 @@ import pytest
 from grbo.errors import ConfigError
 from grbo.model.config import ModelConfig
 from grbo.train.config import (
-    DataConfig, OptimConfig, PretrainConfig, SynthSpec, TrainerConfig, load_config, save_config,
+    DataConfig,
+    OptimConfig,
+    PretrainConfig,
+    SynthSpec,
+    TrainerConfig,
+    load_config,
+    save_config,
 )
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -69,7 +75,8 @@ def test_unknown_key_names_key_and_file(tmp_path):
     ("model: {preset: huge}", r"model\.preset='huge'"),
     ("model: {dropout: 1.5}", r"model\.\S*dropout=1\.5"),
     ("optim: {betas: [0.9]}", r"optim\.betas=\[0\.9\]: expected 2 values"),
-    ("data: {train: [a.tfrecord], synthetic: {num_scenes: 2}}", r"data\.train=\['a\.tfrecord'\], synthetic=Synth"),
+    ("data: {train: [a.tfrecord], synthetic: {num_scenes: 2}}",
+     r"data\.train=\['a\.tfrecord'\], synthetic=Synth"),
     ("data: {batch_size: 3}", r"data: no training scenes"),
 ])
 def test_bad_values_name_key_and_file(tmp_path, text, pattern):
@@ -109,10 +116,12 @@ def test_resolved_config_round_trips(tmp_path):
 
 def test_defaults_are_the_reference_recipe():
     o, t = OptimConfig(), TrainerConfig()
-    assert (o.lr, o.weight_decay, o.grad_clip, o.label_smoothing, o.min_lr_ratio) == (5e-4, 0.01, 0.5, 0.1, 0.01)
+    assert (o.lr, o.weight_decay, o.grad_clip) == (5e-4, 0.01, 0.5)
+    assert (o.label_smoothing, o.min_lr_ratio) == (0.1, 0.01)
     assert t.precision == "fp32" and t.strategy == "auto"
     d = DataConfig(synthetic=SynthSpec())
-    assert (d.max_av_distance, d.train_mask_radius, d.train_max_num, d.train_min_future) == (150.0, 100.0, 32, 5)
+    assert (d.max_av_distance, d.train_mask_radius) == (150.0, 100.0)
+    assert (d.train_max_num, d.train_min_future) == (32, 5)
 
 
 def test_missing_file_and_base_loop(tmp_path):

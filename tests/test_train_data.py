@@ -9,7 +9,11 @@ from grbo.data.scenario import AgentTracks, MapPolylines, Scenario, TrafficSigna
 from grbo.tokens.match import AgentTokens
 from grbo.train.config import DataConfig, SynthSpec
 from grbo.train.data import (
-    EpochBatchSampler, collate_samples, filter_far_from_av, loss_agent_mask, prepare_sample,
+    EpochBatchSampler,
+    collate_samples,
+    filter_far_from_av,
+    loss_agent_mask,
+    prepare_sample,
 )
 
 CFG = DataConfig(synthetic=SynthSpec())
@@ -40,7 +44,8 @@ def _scene(x0: list[float], *, valid_from: list[int] | None = None, role: list[b
                       feature_id=z(0, d=torch.long), start=z(0, d=torch.long), length=z(0, d=torch.long),
                       speed_limit=z(0), valid=z(0, d=torch.bool), links=z(0, 3, d=torch.long),
                       link_valid=z(0, d=torch.bool))
-    sig = TrafficSignals(lane=z(0, d=torch.long), lane_id=z(0, d=torch.long), state=z(0, NUM_STEPS, d=torch.long),
+    sig = TrafficSignals(lane=z(0, d=torch.long), lane_id=z(0, d=torch.long),
+                         state=z(0, NUM_STEPS, d=torch.long),
                          valid=z(0, NUM_STEPS, d=torch.bool), stop_point=z(0, 3), mask=z(0, d=torch.bool))
     return Scenario((sid,), agents, mp, sig).validate()
 

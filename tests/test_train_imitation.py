@@ -4,7 +4,9 @@ checkpoints, NaN stop, vocabulary mismatch, LR schedule."""
 from __future__ import annotations
 
 import csv
+import json
 import math
+import pickle
 from pathlib import Path
 
 import lightning as L
@@ -43,7 +45,8 @@ def _cfg(vocab: Path, out: Path, *extra: str) -> PretrainConfig:
 
 def _log(out: Path) -> list[list[dict[str, str]]]:
     """Per-step rows of every CSV version (one per start/resume) of a run folder."""
-    files = sorted((out / "csv").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
+    files = sorted((out / "csv").glob("version_*/metrics.csv"),
+                   key=lambda p: int(p.parent.name.split("_")[1]))
     return [[r for r in csv.DictReader(open(f)) if r.get("train/loss")] for f in files]
 
 
@@ -66,7 +69,8 @@ def test_killed_and_resumed_run_reproduces_the_loss_sequence(vocab_path, tmp_pat
     # dropout and history dropping stay on (RNG state must be restored), 4 scenes in batches of 2:
     # the kill at step 3 falls in the middle of epoch 1, so the data order must resume mid-epoch
     common = [*MICRO, "model.dropout=0.1", "model.hist_drop_prob=0.1", "optim.label_smoothing=0.1",
-              "data.batch_size=2", "trainer.max_steps=6", "trainer.checkpoint_every=3", "optim.warmup_steps=2"]
+              "data.batch_size=2", "trainer.max_steps=6", "trainer.checkpoint_every=3",
+              "optim.warmup_steps=2"]
     full = run_pretrain(_cfg(vocab_path, tmp_path / "full", *common))
     ref = _losses(_log(tmp_path / "full")[0])
     assert sorted(ref) == list(range(6)) and full.global_step == 6
@@ -96,7 +100,7 @@ def test_checkpoints_are_complete_and_written_atomically(vocab_path, tmp_path):
     # a save that fails half-way leaves the previous file intact and no temporary behind
     io = AtomicCheckpointIO("x: 1\n")
     before = res.last_checkpoint.read_bytes()
-    with pytest.raises(Exception):
+    with pytest.raises((AttributeError, TypeError, pickle.PicklingError)):
         io.save_checkpoint({"bad": lambda: None}, res.last_checkpoint)  # lambdas do not pickle
     assert res.last_checkpoint.read_bytes() == before
     assert not [p for p in res.last_checkpoint.parent.iterdir() if p.name.endswith(".tmp")]
@@ -163,3 +167,34 @@ def test_overfitting_four_synthetic_scenes(vocab_path, tmp_path):
     assert min(loss[-5:]) < LOSS_BOUND, loss
     assert max(acc[-5:]) > ACC_BOUND, acc
     assert (res.out_dir / "policy.pt").is_file()
+
+
+def test_cli_trains_from_tfrecords_with_validation_and_exports(vocab_path, tmp_path, capsys):
+    from grbo.cli.main import main
+    from grbo.data.synth import generate
+    from grbo.data.womd import write_scenarios
+
+    scenes = list(generate(4, 0, density=0.5))
+    write_scenarios(tmp_path / "train.tfrecord", scenes[:3])
+    write_scenarios(tmp_path / "val.tfrecord", scenes[3:])
+    out = tmp_path / "run"
+    rc = main(["pretrain", "--config", str(CONFIGS / "experiment" / "pretrain_overfit4.yaml"), *MICRO,
+               f"vocab={vocab_path}", f"model.vocab_size={VOCAB_SIZE}", "data.synthetic=null",
+               f"data.train=[{tmp_path / 'train.tfrecord'}]", f"data.val=[{tmp_path / 'val.tfrecord'}]",
+               "data.in_memory=false", "data.batch_size=2", "trainer.max_steps=2", "trainer.val_every=2",
+               "--out", str(out), "--json"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    summary = json.loads(text[text.index("{\n"):])
+    assert summary["global_step"] == 2 and summary["policy"] == str(out / "policy.pt")
+    rows = [r for r in csv.DictReader(open(out / "csv" / "version_0" / "metrics.csv"))]
+    assert sum(1 for r in rows if r.get("train/loss")) == 2
+    val = [float(r["val/loss"]) for r in rows if r.get("val/loss")]
+    assert len(val) == 1 and 0.0 < val[0] < 10.0
+    from grbo.model.checkpoint import load_policy
+
+    policy, vocab, extra = load_policy(out / "policy.pt")
+    assert vocab.size == VOCAB_SIZE and policy.cfg.hidden_dim == 16 and extra["global_step"] == 2
+    assert extra["kind"] == "pretrain" and (out / "policy.yaml").is_file()
+    assert load_config(PretrainConfig, out / "config.yaml").trainer.out_dir == str(out)
+    assert list((out / "tensorboard").glob("version_0/events.out.tfevents.*"))

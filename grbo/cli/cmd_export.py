@@ -40,18 +40,26 @@ SHARD_GLOB = "submission.binproto-*"
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "export-wosac", help="write a WOSAC leaderboard submission (sharded protos + tar.gz)",
+        "export-wosac",
+        help="write a WOSAC leaderboard submission (sharded protos + tar.gz)",
         description="Roll out a checkpoint on every scene (32 joint rollouts of 80 steps for the agents "
-                    "valid at step 10), validate each scene against the official shape rules and write "
-                    "SimAgentsChallengeSubmission shards and submission.tar.gz into --out.")
+        "valid at step 10), validate each scene against the official shape rules and write "
+        "SimAgentsChallengeSubmission shards and submission.tar.gz into --out.",
+    )
     p.add_argument("--checkpoint", required=True, help="a grbo checkpoint (.pt)")
-    p.add_argument("--data", required=True, nargs="+", help="Scenario TFRecords, globs, folders or a prepared cache")
+    p.add_argument(
+        "--data", required=True, nargs="+", help="Scenario TFRecords, globs, folders or a prepared cache"
+    )
     p.add_argument("--out", required=True, help="output folder (created if missing)")
-    p.add_argument("--rollouts", type=int, default=WOSAC_ROLLOUTS, help="rollouts per scene (WOSAC requires 32)")
+    p.add_argument(
+        "--rollouts", type=int, default=WOSAC_ROLLOUTS, help="rollouts per scene (WOSAC requires 32)"
+    )
     p.add_argument("--sampler", default="top_k", help="sampler name (default top_k)")
     p.add_argument("--k", type=int, default=48, help="top-k (CAT-K's WOSAC setting: 48)")
     p.add_argument("--temperature", type=float, default=1.0)
-    p.add_argument("--seed", type=int, default=0, help="base seed; each scene's seed derives from it and its id")
+    p.add_argument(
+        "--seed", type=int, default=0, help="base seed; each scene's seed derives from it and its id"
+    )
     p.add_argument("--shard-size", type=int, default=300, help="scenes per shard file (default 300)")
     p.add_argument("--max-scenes", type=int, default=None, help="export only the first N scenes (a dry run)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
@@ -67,10 +75,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--uses-camera-data", action="store_true")
     m.add_argument("--uses-public-model-pretraining", action="store_true")
     m.add_argument("--public-model-names", nargs="*", default=[], help="pretrained public models used")
-    m.add_argument("--num-model-parameters", default=None,
-                   help="model size with a K/M/B/T suffix, e.g. 7M (default: counted from the checkpoint)")
-    m.add_argument("--acknowledge-complies-with-closed-loop-requirement", action="store_true",
-                   help="required: the agents were simulated closed-loop, as the challenge rules demand")
+    m.add_argument(
+        "--num-model-parameters",
+        default=None,
+        help="model size with a K/M/B/T suffix, e.g. 7M (default: counted from the checkpoint)",
+    )
+    m.add_argument(
+        "--acknowledge-complies-with-closed-loop-requirement",
+        action="store_true",
+        help="required: the agents were simulated closed-loop, as the challenge rules demand",
+    )
     p.set_defaults(func=run)
 
 
@@ -91,7 +105,13 @@ def rollouts_from_arrays(scn: Any, arrays: dict[str, np.ndarray]) -> Any:
     for key in ("x", "y", "z", "heading", "object_ids"):
         if key not in arrays:
             raise DataError(f"scenario {scn.scenario_id[0]}: rollout arrays lack '{key}'")
-    traj = np.stack([np.asarray(arrays[k], dtype=np.float32) for k in ("x", "y", "z", "heading")], -1)
+    parts = [np.asarray(arrays[k], dtype=np.float32) for k in ("x", "y", "z", "heading")]
+    if len({a.shape for a in parts}) != 1:
+        raise DataError(
+            f"scenario {scn.scenario_id[0]}: x, y, z, heading have shapes "
+            f"{[a.shape for a in parts]}; expected one [G, N, 80] shape"
+        )
+    traj = np.stack(parts, -1)
     return scenario_rollouts(scn, traj, object_ids=[int(i) for i in np.asarray(arrays["object_ids"])])
 
 
@@ -135,7 +155,9 @@ class StreamingSubmissionWriter:
 
         validate_scenario_rollouts(sr, scn, num_rollouts=self.num_rollouts)
         if sr.scenario_id in self._ids:
-            raise DataError(f"scenario {sr.scenario_id}: appears twice in the data; a submission holds each scene once")
+            raise DataError(
+                f"scenario {sr.scenario_id}: appears twice in the data; a submission holds each scene once"
+            )
         self._ids.add(sr.scenario_id)
         one = P.SimAgentsChallengeSubmission()
         one.scenario_rollouts.append(sr)
@@ -172,7 +194,9 @@ class StreamingSubmissionWriter:
             os.replace(part, dst)
             named.append(dst)
         tar_tmp = self._stage / self.archive
-        with tarfile.open(tar_tmp, mode="w:gz", compresslevel=1) as tar:  # streams from disk; floats barely compress
+        with tarfile.open(
+            tar_tmp, mode="w:gz", compresslevel=1
+        ) as tar:  # streams from disk; floats barely compress
             for shard in named:
                 tar.add(shard, arcname=shard.name)
         for shard in named:
@@ -202,9 +226,17 @@ class StreamingSubmissionWriter:
             self.abort()
 
 
-def export_rollouts(items: Iterable[tuple[Any, dict[str, np.ndarray]]], out_dir: str | os.PathLike, meta: Any, *,
-                    shard_size: int = 300, archive: str = "submission.tar.gz", overwrite: bool = False,
-                    num_rollouts: int = WOSAC_ROLLOUTS, progress: bool = False) -> StreamingSubmissionWriter:
+def export_rollouts(
+    items: Iterable[tuple[Any, dict[str, np.ndarray]]],
+    out_dir: str | os.PathLike,
+    meta: Any,
+    *,
+    shard_size: int = 300,
+    archive: str = "submission.tar.gz",
+    overwrite: bool = False,
+    num_rollouts: int = WOSAC_ROLLOUTS,
+    progress: bool = False,
+) -> StreamingSubmissionWriter:
     """Write (scene, WOSAC arrays) pairs as a validated, sharded, packed submission in ``out_dir``.
 
     items: an iterable (consumed lazily) of (B = 1 ``Scenario``, arrays with x, y, z, heading
@@ -216,22 +248,24 @@ def export_rollouts(items: Iterable[tuple[Any, dict[str, np.ndarray]]], out_dir:
     out = Path(out_dir)
     old = sorted(out.glob(SHARD_GLOB)) + ([out / archive] if (out / archive).exists() else [])
     if old and not overwrite:
-        raise GrboError(f"{out} already holds a submission ({old[0].name}, ...); pass --overwrite or choose "
-                        f"another --out")
+        raise GrboError(
+            f"{out} already holds a submission ({old[0].name}, ...); pass --overwrite or choose another --out"
+        )
     bar = tqdm(desc="export-wosac", unit="scene", disable=not progress, dynamic_ncols=True)
-    with StreamingSubmissionWriter(out, meta, shard_size, archive, num_rollouts) as w:
+    with bar, StreamingSubmissionWriter(out, meta, shard_size, archive, num_rollouts) as w:
         for scn, arrays in items:
             scn = scn.to("cpu")
             sid = scn.scenario_id[0]
             try:
                 w.add(rollouts_from_arrays(scn, arrays), scn)
             except DataError as e:
-                raise DataError(f"scene {w.scenes + 1} ({sid}) breaks a submission rule, export stopped and "
-                                f"nothing written to {out}: {e}") from None
+                raise DataError(
+                    f"scene {w.scenes + 1} ({sid}) breaks a submission rule, export stopped and "
+                    f"nothing written to {out}: {e}"
+                ) from None
             bar.update(1)
             bar.set_postfix(shards=len(w.shards))
         w.commit()
-    bar.close()
     for stale in set(old) - set(w.shards) - {out / archive}:  # an older submission with another shard count
         stale.unlink()
     return w
@@ -241,15 +275,24 @@ def _metadata(args: argparse.Namespace, num_params: str) -> Any:
     from grbo.data.submission import SubmissionMetadata
 
     if not args.acknowledge_complies_with_closed_loop_requirement:
-        raise GrboError("--acknowledge-complies-with-closed-loop-requirement is required: the Sim Agents "
-                        "Challenge accepts only closed-loop simulations (grbo's rollouts are closed-loop)")
+        raise GrboError(
+            "--acknowledge-complies-with-closed-loop-requirement is required: the Sim Agents "
+            "Challenge accepts only closed-loop simulations (grbo's rollouts are closed-loop)"
+        )
     return SubmissionMetadata(
-        account_name=args.account_name, unique_method_name=args.method_name, num_model_parameters=num_params,
-        authors=tuple(args.authors), affiliation=args.affiliation, description=args.description,
-        method_link=args.method_link, uses_lidar_data=args.uses_lidar_data, uses_camera_data=args.uses_camera_data,
+        account_name=args.account_name,
+        unique_method_name=args.method_name,
+        num_model_parameters=num_params,
+        authors=tuple(args.authors),
+        affiliation=args.affiliation,
+        description=args.description,
+        method_link=args.method_link,
+        uses_lidar_data=args.uses_lidar_data,
+        uses_camera_data=args.uses_camera_data,
         uses_public_model_pretraining=args.uses_public_model_pretraining,
         public_model_names=tuple(args.public_model_names),
-        acknowledge_complies_with_closed_loop_requirement=True).validate()
+        acknowledge_complies_with_closed_loop_requirement=True,
+    ).validate()
 
 
 def _sampler_kw(args: argparse.Namespace) -> dict[str, Any]:
@@ -275,23 +318,37 @@ def run(args: argparse.Namespace) -> int:
     from grbo.model.checkpoint import load_policy
 
     if args.rollouts != WOSAC_ROLLOUTS:
-        raise GrboError(f"--rollouts {args.rollouts}: a WOSAC submission needs exactly {WOSAC_ROLLOUTS} "
-                        f"joint rollouts per scene")
+        raise GrboError(
+            f"--rollouts {args.rollouts}: a WOSAC submission needs exactly {WOSAC_ROLLOUTS} "
+            f"joint rollouts per scene"
+        )
     if args.shard_size < 1:
         raise GrboError(f"--shard-size {args.shard_size}: must be >= 1")
-    if args.num_model_parameters is not None:
-        _metadata(args, args.num_model_parameters)  # fail on bad metadata before loading anything
+    _metadata(args, args.num_model_parameters or "1K")  # fail on bad metadata before loading anything
     policy, _vocab, _extra = load_policy(args.checkpoint, device=args.device)
     n_params = args.num_model_parameters or format_num_parameters(sum(p.numel() for p in policy.parameters()))
     meta = _metadata(args, n_params)
     t0 = time.time()
-    items = rollout_scenes(policy, _scenes(args.data, args.max_scenes), rollouts=args.rollouts,
-                           sampler=args.sampler, sampler_kw=_sampler_kw(args), seed=args.seed, device=args.device)
-    w = export_rollouts(items, args.out, meta, shard_size=args.shard_size, overwrite=args.overwrite, progress=True)
+    items = rollout_scenes(
+        policy,
+        _scenes(args.data, args.max_scenes),
+        rollouts=args.rollouts,
+        sampler=args.sampler,
+        sampler_kw=_sampler_kw(args),
+        seed=args.seed,
+        device=args.device,
+    )
+    w = export_rollouts(
+        items, args.out, meta, shard_size=args.shard_size, overwrite=args.overwrite, progress=True
+    )
     out = Path(args.out)
     size = (out / w.archive).stat().st_size
-    print(f"exported {w.scenes} scene(s) x {args.rollouts} rollouts in {time.time() - t0:.1f} s "
-          f"(model size {n_params})")
+    print(
+        f"exported {w.scenes} scene(s) x {args.rollouts} rollouts in {time.time() - t0:.1f} s "
+        f"(model size {n_params})"
+    )
     print(f"shards: {len(w.shards)} x {SHARD_GLOB} in {out}")
-    print(f"submission: {out / w.archive} ({size / 1e6:.1f} MB) -- upload it on the Sim Agents Challenge page")
+    print(
+        f"submission: {out / w.archive} ({size / 1e6:.1f} MB) -- upload it on the Sim Agents Challenge page"
+    )
     return 0

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 HELP = """Train a SMART-style policy by next-token prediction on logged (or synthetic) scenes.
 
 examples:
   grbo pretrain --config configs/train/pretrain_nano.yaml
   grbo pretrain --config configs/train/pretrain_nano.yaml optim.lr=1e-4 model.preset=mini --out runs/m
-  grbo pretrain --config configs/train/pretrain_nano.yaml --out runs/m --resume
+  grbo pretrain --out runs/m --resume            (config from runs/m/config.yaml)
   grbo pretrain --config configs/train/pretrain_tiny.yaml trainer.devices=8 trainer.strategy=ddp
 
 The run folder holds checkpoints/last.ckpt (resume point), csv/ and tensorboard/ logs, config.yaml
@@ -20,7 +21,9 @@ The run folder holds checkpoints/last.ckpt (resume point), csv/ and tensorboard/
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("pretrain", help="imitation pre-training (next-token prediction)",
                               description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", required=True, help="YAML config (configs/train/*.yaml, configs/experiment/*.yaml)")
+    p.add_argument("--config", default=None,
+                   help="YAML config (configs/train/*.yaml, configs/experiment/*.yaml); with --resume and "
+                        "--out it defaults to OUT/config.yaml")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides, e.g. optim.lr=1e-4")
     p.add_argument("--out", default=None, help="run folder (overrides trainer.out_dir)")
     p.add_argument("--resume", nargs="?", const=True, default=False, metavar="CKPT",
@@ -31,10 +34,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from grbo.errors import ConfigError
     from grbo.train.config import PretrainConfig, dump_config, load_config
     from grbo.train.loop import run_pretrain, with_out_dir
 
-    cfg = with_out_dir(load_config(PretrainConfig, args.config, args.overrides), args.out)
+    path = args.config
+    if path is None:
+        if not (args.resume and args.out):
+            raise ConfigError("--config is required (it may be left out only with --resume and --out)")
+        path = Path(args.out) / "config.yaml"
+    cfg = with_out_dir(load_config(PretrainConfig, path, args.overrides), args.out)
     if args.print_config:
         print(dump_config(cfg), end="")
         return 0

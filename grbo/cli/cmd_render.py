@@ -18,8 +18,12 @@ from grbo.errors import GrboError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("render", help="draw a scene (PNG) or animate it (GIF / MP4)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "render",
+        help="draw a scene (PNG) or animate it (GIF / MP4)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("path", metavar="PATH", help="Scenario TFRecord file, glob or folder")
     p.add_argument("--out", required=True, metavar="FILE", help="output .png, .gif or .mp4")
     p.add_argument("--scene", default=None, metavar="ID", help="scenario id or 0-based index in PATH")
@@ -51,8 +55,9 @@ def step_of(time: float | None, step: int | None) -> int:
     if time is not None:
         t = CURRENT_INDEX + int(round(time / DT))
     if not 0 <= t < NUM_STEPS:
-        raise GrboError(f"--time/--step selects step {t}; it must lie in 0..{NUM_STEPS - 1} "
-                        f"(time -1.0 .. 8.0 s)")
+        raise GrboError(
+            f"--time/--step selects step {t}; it must lie in 0..{NUM_STEPS - 1} (time -1.0 .. 8.0 s)"
+        )
     return t
 
 
@@ -70,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         from grbo.viz.video import render_animation
 
-        render_animation(scn, out, fps=args.fps, radius=args.radius,
-                         titles=[f"scenario {scn.scenario_id[0]}"])
+        render_animation(
+            scn, out, fps=args.fps, radius=args.radius, titles=[f"scenario {scn.scenario_id[0]}"]
+        )
     print(f"wrote {out}")
     return 0

@@ -64,6 +64,10 @@ class PolicyInputs:
         """Each scene g times in a row (rows b*g .. b*g+g-1 are scene b)."""
         return self._map(lambda t: t.repeat_interleave(g, dim=0))
 
+    def every(self, g: int) -> PolicyInputs:
+        """Rows 0, g, 2g, ...: one row per scene of inputs repeated with ``repeat_interleave(g)``."""
+        return self._map(lambda t: t[::g])
+
     def slots(self, n: int) -> PolicyInputs:
         """The first n token slots (for prefix recomputation)."""
         per_slot = ("token", "valid", "pose", "gt_pose", "gt_valid")

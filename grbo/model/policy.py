@@ -23,8 +23,14 @@ from torch import Tensor, nn
 
 from grbo.constants import NUM_HISTORY_SLOTS, NUM_TOKEN_SLOTS
 from grbo.errors import ConfigError
-from grbo.model.attention import (GatedAttention, gather_rows, masked_fill_rows, radius_neighbors,
-                                  normalize_rel, relative_pose_features)
+from grbo.model.attention import (
+    GatedAttention,
+    gather_rows,
+    masked_fill_rows,
+    normalize_rel,
+    radius_neighbors,
+    relative_pose_features,
+)
 from grbo.model.config import ModelConfig
 from grbo.model.embed import FourierEmbedding, MLPEmbedding, MLPLayer, init_weights
 from grbo.model.inputs import PolicyInputs
@@ -140,10 +146,13 @@ class SmartPolicy(nn.Module):
         return torch.stack([emb(self.token_box[i]) for i, emb in enumerate(self.token_emb)])
 
     # ---- teacher-forced ----------------------------------------------------------------------
-    def forward(self, inp: PolicyInputs, map_enc: MapEncoding | None = None) -> Tensor:
-        """Teacher-forced logits [B, A, T, K] over the T slots of ``inp`` (the output at slot s
-        predicts slot s + 1). ``map_enc`` reuses an encoding of the same B scenes."""
-        map_enc = map_enc if map_enc is not None else self.encode_map(inp)
+    def forward(self, inp: PolicyInputs, map_enc: MapEncoding | None = None, group_size: int = 1) -> Tensor:
+        """Teacher-forced logits [R, A, T, K] over the T slots of ``inp`` (the output at slot s
+        predicts slot s + 1). With ``group_size`` G, the R = B*G rows of ``inp`` are G rollouts
+        of each of B scenes (rows b*G .. b*G+G-1, e.g. ``inputs.repeat_interleave(G).with_future``)
+        and the map is encoded once per scene. ``map_enc`` reuses an encoding of the B scenes."""
+        if map_enc is None:
+            map_enc = self.encode_map(inp if group_size == 1 else inp.every(group_size))
         t_all = inp.num_slots
         table = self.token_table()
         x = self._slot_input(table, inp.ttype.unsqueeze(-1), inp.token, inp.pose,
@@ -156,7 +165,7 @@ class SmartPolicy(nn.Module):
             k, v = self.t_layers[layer_i].project_source(xs)
             return k[:, :, src], v[:, :, src]
 
-        x = self._decode(x, inp.pose, inp.valid, t_edges, temporal_kv, map_enc, group_size=1)
+        x = self._decode(x, inp.pose, inp.valid, t_edges, temporal_kv, map_enc, group_size)
         return self._logits(x, inp.pose, inp.goal.unsqueeze(2), inp.goal_valid.unsqueeze(2))
 
     # ---- incremental -------------------------------------------------------------------------

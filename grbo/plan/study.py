@@ -46,6 +46,7 @@ class StudyConfig:
     others: str = "policy"  # "policy" (reactive sim agents) or "log" (log replay)
     num_replans: int = 16
     temperature: float = 1.0
+    crop_radius: float | None = None  # keep only agents that come this close (m) to the logged SDC
     gif_scenes: int = 2  # scenes with a side-by-side GIF of the first two strategies
     gif_stride: int = 2  # draw every n-th 10 Hz step
 
@@ -70,6 +71,22 @@ def parse_strategy(name: str) -> tuple[str, dict[str, Any]]:
     if "adaptive" in opts:
         over["adaptive_t_warm"] = True
     return base, over
+
+
+def crop_agents(scn: Scenario, radius: float) -> Scenario:
+    """Keep the agents of a B = 1 scene that come within ``radius`` metres of the SDC's logged
+    position at the same step (indices 10..90), and the SDC: a CPU-scale knob that removes agents
+    which cannot interact with the ego within 8 s."""
+    a = scn.agents
+    e = int(scn.sdc_index[0])
+    fut = slice(10, None)
+    both = a.valid[0, :, fut] & a.valid[0, e : e + 1, fut]
+    dist = torch.linalg.norm(a.xy[0, :, fut] - a.xy[0, e : e + 1, fut], dim=-1)
+    near = (torch.where(both, dist, torch.full_like(dist, float("inf"))).amin(-1) <= radius) & a.mask[0]
+    near[e] = True
+    idx = near.nonzero()[:, 0]
+    agents = dataclasses.replace(a, **{f.name: getattr(a, f.name)[:, idx] for f in dataclasses.fields(a)})
+    return dataclasses.replace(scn, agents=agents)
 
 
 def planner_for(policy: Any, strategy: str, cfg: StudyConfig) -> ClosedLoopPlanner:
@@ -283,6 +300,8 @@ def run_closed_loop_study(checkpoint: str | Path | None = None, *, policy: Any =
     if not scenes:
         raise ConfigError(f"run_closed_loop_study: no unprotected straight / right-turn scenes in data={data!r} "
                           f"scene_list={scene_list!r} synthetic={synthetic}")
+    if cfg.crop_radius is not None:
+        scenes = [(crop_agents(s, cfg.crop_radius), t) for s, t in scenes]
     scenes = [(s.to(device), t) for s, t in scenes]
     out = Path(out_dir)
     sel: dict[str, Any] = {}

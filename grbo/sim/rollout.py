@@ -25,7 +25,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from grbo.constants import CANONICAL_BOX, NUM_FUTURE_TOKENS, NUM_HISTORY_SLOTS, NUM_TOKEN_TYPES, STEPS_PER_TOKEN
+from grbo.constants import (
+    CANONICAL_BOX,
+    NUM_FUTURE_TOKENS,
+    NUM_HISTORY_SLOTS,
+    NUM_TOKEN_TYPES,
+    STEPS_PER_TOKEN,
+)
 from grbo.data.scenario import Scenario
 from grbo.geometry import rotate, wrap_angle
 from grbo.sampling.base import Sampler, StepContext, bind

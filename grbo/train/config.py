@@ -127,7 +127,8 @@ class TrainerConfig:
 
     def __post_init__(self) -> None:
         _require(self.max_steps >= 1 or self.max_steps == -1, f"max_steps={self.max_steps}: need >= 1 or -1")
-        _require(self.max_epochs >= 1 or self.max_epochs == -1, f"max_epochs={self.max_epochs}: need >= 1 or -1")
+        _require(self.max_epochs >= 1 or self.max_epochs == -1,
+                 f"max_epochs={self.max_epochs}: need >= 1 or -1")
         _require(self.max_steps != -1 or self.max_epochs != -1, "max_steps=-1 and max_epochs=-1: set one")
         _require(self.devices >= 1, f"devices={self.devices}: need >= 1")
         _require(self.num_nodes >= 1, f"num_nodes={self.num_nodes}: need >= 1")
@@ -275,7 +276,8 @@ def _coerce(tp: Any, value: Any, *, where: str, key: str, base: Any = None) -> A
             raise ConfigError(f"{where}: {key}={value!r}: expected one of {list(args)}")
         return value
     if dataclasses.is_dataclass(tp):
-        return from_dict(tp, value, where=where, prefix=f"{key}.", base=base if isinstance(base, tp) else None)
+        start = base if isinstance(base, tp) else None
+        return from_dict(tp, value, where=where, prefix=f"{key}.", base=start)
     if origin is tuple:
         if isinstance(value, str) and args and args[0] is str:
             value = [value]
@@ -285,7 +287,8 @@ def _coerce(tp: Any, value: Any, *, where: str, key: str, base: Any = None) -> A
             return tuple(_coerce(args[0], v, where=where, key=f"{key}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(f"{where}: {key}={value!r}: expected {len(args)} values")
-        return tuple(_coerce(a, v, where=where, key=f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(_coerce(a, v, where=where, key=f"{key}[{i}]")
+                     for i, (a, v) in enumerate(zip(args, value)))
     if origin in (dict, Mapping) or tp in (dict, Any):
         return value
     return _scalar(tp, value, bad)

@@ -49,8 +49,8 @@ def rng_state() -> dict[str, Any]:
     plain Python values only (so ``torch.load(weights_only=True)`` reads them)."""
     name, keys, pos, has_gauss, cached = np.random.get_state()
     state: dict[str, Any] = {"torch": torch.get_rng_state(),
-                             "numpy": (name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss),
-                                       float(cached)),
+                             "numpy": (name, torch.from_numpy(keys.astype(np.int64)), int(pos),
+                                       int(has_gauss), float(cached)),
                              "python": random.getstate()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
@@ -171,11 +171,12 @@ class ImitationModule(L.LightningModule):
                               f"{meta['vocab_fingerprint']}) than {self.cfg.vocab} "
                               f"({vocab_fingerprint(self.vocab)})")
         mine = to_dict(self.cfg.model)
-        diff = sorted(k for k in set(mine) | set(meta["model_config"]) if mine.get(k) != meta["model_config"].get(k))
+        saved = meta["model_config"]
+        diff = sorted(k for k in set(mine) | set(saved) if mine.get(k) != saved.get(k))
         if diff:
             k = diff[0]
             raise ConfigError(f"checkpoint model differs from the config: model.{k}="
-                              f"{meta['model_config'].get(k)!r} in the checkpoint, {mine.get(k)!r} in the config")
+                              f"{saved.get(k)!r} in the checkpoint, {mine.get(k)!r} in the config")
         self._pending_rng = meta["rng"]
 
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:

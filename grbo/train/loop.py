@@ -48,7 +48,8 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         super().__init__()
         self.config_yaml = config_yaml
 
-    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any,
+                        storage_options: Any | None = None) -> None:
         if storage_options is not None:
             raise TypeError("AtomicCheckpointIO does not take storage_options")
         path = Path(path)
@@ -70,12 +71,13 @@ def load_vocab(cfg: PretrainConfig) -> MotionVocab:
     return MotionVocab.default() if cfg.vocab == "default" else MotionVocab.load(cfg.vocab)
 
 
-def build_trainer(cfg: PretrainConfig, callbacks: Sequence[Callback] = (), *, has_val: bool = False) -> L.Trainer:
+def build_trainer(cfg: PretrainConfig, callbacks: Sequence[Callback] = (), *,
+                  has_val: bool = False) -> L.Trainer:
     """A Lightning trainer for ``cfg.trainer`` (DDP when strategy=ddp and devices/nodes > 1)."""
     t, out = cfg.trainer, Path(cfg.trainer.out_dir)
-    ckpt = ModelCheckpoint(dirpath=out / "checkpoints", filename="step{step:07d}", auto_insert_metric_name=False,
-                           every_n_train_steps=t.checkpoint_every, save_last=True, save_top_k=1,
-                           save_on_train_epoch_end=False)
+    ckpt = ModelCheckpoint(dirpath=out / "checkpoints", filename="step{step:07d}",
+                           auto_insert_metric_name=False, every_n_train_steps=t.checkpoint_every,
+                           save_last=True, save_top_k=1, save_on_train_epoch_end=False)
     val = {"val_check_interval": t.val_every, "check_val_every_n_epoch": None} if has_val and t.val_every \
         else {"limit_val_batches": 0}
     strategy: Any = t.strategy
@@ -88,7 +90,8 @@ def build_trainer(cfg: PretrainConfig, callbacks: Sequence[Callback] = (), *, ha
         accelerator=t.accelerator, devices=t.devices, num_nodes=t.num_nodes, strategy=strategy,
         gradient_clip_val=cfg.optim.grad_clip or None, gradient_clip_algorithm="norm",
         log_every_n_steps=t.log_every, callbacks=[*callbacks, ckpt],
-        logger=[CSVLogger(out, name="csv"), TensorBoardLogger(out, name="tensorboard", default_hp_metric=False)],
+        logger=[CSVLogger(out, name="csv"),
+                TensorBoardLogger(out, name="tensorboard", default_hp_metric=False)],
         plugins=[AtomicCheckpointIO(dump_config(cfg))], use_distributed_sampler=False,
         num_sanity_val_steps=0, enable_progress_bar=t.progress_bar, enable_model_summary=False,
         default_root_dir=out, **val)
@@ -121,33 +124,29 @@ def run_pretrain(cfg: PretrainConfig, *, resume: bool | str | None = False,
         warnings.filterwarnings("ignore", message=".*overridden `transfer_batch_to_device`.*")
         warnings.filterwarnings("ignore", message="Checkpoint directory .* exists and is not empty")
         # our EpochBatchSampler resumes mid-epoch from global_step (data.py), Lightning cannot see that
-        warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch")
+        warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before")
         trainer.fit(module, datamodule=data, ckpt_path=str(ckpt_path) if ckpt_path else None)
     last = out / "checkpoints" / LAST
     trainer.save_checkpoint(last)  # the exact end state (periodic saves may lag max_steps)
-    policy_path = export_policy(module, cfg, out / POLICY_FILE, trainer.global_step) if trainer.is_global_zero \
-        else None
+    policy_path = None
+    if trainer.is_global_zero:
+        policy_path = export_policy(module, cfg, out / POLICY_FILE, trainer.global_step)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
     return PretrainResult(out, policy_path, last, int(trainer.global_step), metrics)
 
 
 def export_policy(module: ImitationModule, cfg: PretrainConfig, path: Path, step: int) -> Path:
     """Write the grbo checkpoint (policy weights, model config, vocabulary) plus config.yaml beside it."""
+    from grbo.model.checkpoint import save_checkpoint
+
     extra = {"kind": "pretrain", "global_step": step, "config": to_dict(cfg)}
-    policy, vocab = module.policy.cpu(), module.vocab.to("cpu")
-    try:
-        from grbo.model.checkpoint import save_checkpoint
-    except ImportError:  # grbo.model.checkpoint not installed yet: same content, plain torch file
-        warnings.warn("grbo.model.checkpoint is missing; policy.pt written in the fallback layout", stacklevel=2)
-        atomic_torch_save({"model_config": to_dict(cfg.model), "state_dict": policy.state_dict(),
-                           "vocab": {"traj": vocab.traj, "box": vocab.box, "meta": vocab.meta},
-                           "extra": extra}, path)
-    else:
-        save_checkpoint(path, policy, vocab, extra)
+    save_checkpoint(path, module.policy.cpu(), module.vocab.to("cpu"), extra)
     save_config(cfg, path.with_suffix(".yaml"))
     return path
 
 
 def with_out_dir(cfg: PretrainConfig, out: str | None) -> PretrainConfig:
     """``cfg`` with ``trainer.out_dir`` replaced (the CLI's ``--out``)."""
-    return cfg if not out else dataclasses.replace(cfg, trainer=dataclasses.replace(cfg.trainer, out_dir=str(out)))
+    if not out:
+        return cfg
+    return dataclasses.replace(cfg, trainer=dataclasses.replace(cfg.trainer, out_dir=str(out)))

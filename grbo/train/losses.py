@@ -32,7 +32,8 @@ class TokenLoss:
     count: Tensor  # number of masked entries (int64); detached
 
 
-def token_cross_entropy(logits: Tensor, labels: Tensor, mask: Tensor, *, label_smoothing: float = 0.0) -> TokenLoss:
+def token_cross_entropy(logits: Tensor, labels: Tensor, mask: Tensor, *,
+                        label_smoothing: float = 0.0) -> TokenLoss:
     """Masked mean cross-entropy of ``logits [..., K]`` against ``labels [...]`` (int64 ids).
 
     ``mask [...]`` bool selects the entries that count; masked-out labels may hold anything (they are
@@ -41,8 +42,8 @@ def token_cross_entropy(logits: Tensor, labels: Tensor, mask: Tensor, *, label_s
     zero gradient), not NaN.
     """
     if logits.shape[:-1] != labels.shape or labels.shape != mask.shape:
-        raise ValueError(f"token_cross_entropy: logits {tuple(logits.shape)}, labels {tuple(labels.shape)} and "
-                         f"mask {tuple(mask.shape)} disagree")
+        raise ValueError(f"token_cross_entropy: logits {tuple(logits.shape)}, labels "
+                         f"{tuple(labels.shape)} and mask {tuple(mask.shape)} disagree")
     k = logits.shape[-1]
     flat = logits.reshape(-1, k).float()
     safe = torch.where(mask, labels, torch.zeros_like(labels)).reshape(-1).long()

@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.collections import LineCollection, PatchCollection, PolyCollection  # noqa: E402
+from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch, Polygon  # noqa: E402
 
@@ -28,26 +28,51 @@ from grbo.constants import CURRENT_INDEX, DT, NUM_STEPS, AgentKind, MapKind, Roa
 from grbo.data.scenario import Scenario  # noqa: E402
 
 BACKGROUND = "#d4d4d4"
-KIND_COLOR = {AgentKind.VEHICLE: "#3a6fb0", AgentKind.PEDESTRIAN: "#f28e2b", AgentKind.CYCLIST: "#2e9e4f",
-              AgentKind.OTHER: "#8c6bb1"}
+KIND_COLOR = {
+    AgentKind.VEHICLE: "#3a6fb0",
+    AgentKind.PEDESTRIAN: "#f28e2b",
+    AgentKind.CYCLIST: "#2e9e4f",
+    AgentKind.OTHER: "#8c6bb1",
+}
 SDC_COLOR = "#d62728"
-SIGNAL_COLOR = {SignalState.UNKNOWN: "#7f7f7f", SignalState.ARROW_STOP: "#e31a1c", SignalState.STOP: "#e31a1c",
-                SignalState.FLASHING_STOP: "#fb9a99", SignalState.ARROW_CAUTION: "#ffd92f",
-                SignalState.CAUTION: "#ffd92f", SignalState.FLASHING_CAUTION: "#ffed6f",
-                SignalState.ARROW_GO: "#1fbf3f", SignalState.GO: "#1fbf3f"}
-_YELLOW = {RoadLineType.BROKEN_SINGLE_YELLOW, RoadLineType.BROKEN_DOUBLE_YELLOW, RoadLineType.SOLID_SINGLE_YELLOW,
-           RoadLineType.SOLID_DOUBLE_YELLOW, RoadLineType.PASSING_DOUBLE_YELLOW}
-_BROKEN = {RoadLineType.BROKEN_SINGLE_WHITE, RoadLineType.BROKEN_SINGLE_YELLOW, RoadLineType.BROKEN_DOUBLE_YELLOW}
-_DOUBLE = {RoadLineType.SOLID_DOUBLE_WHITE, RoadLineType.BROKEN_DOUBLE_YELLOW, RoadLineType.SOLID_DOUBLE_YELLOW,
-           RoadLineType.PASSING_DOUBLE_YELLOW}
+SIGNAL_COLOR = {
+    SignalState.UNKNOWN: "#7f7f7f",
+    SignalState.ARROW_STOP: "#e31a1c",
+    SignalState.STOP: "#e31a1c",
+    SignalState.FLASHING_STOP: "#fb9a99",
+    SignalState.ARROW_CAUTION: "#ffd92f",
+    SignalState.CAUTION: "#ffd92f",
+    SignalState.FLASHING_CAUTION: "#ffed6f",
+    SignalState.ARROW_GO: "#1fbf3f",
+    SignalState.GO: "#1fbf3f",
+}
+_YELLOW = {
+    RoadLineType.BROKEN_SINGLE_YELLOW,
+    RoadLineType.BROKEN_DOUBLE_YELLOW,
+    RoadLineType.SOLID_SINGLE_YELLOW,
+    RoadLineType.SOLID_DOUBLE_YELLOW,
+    RoadLineType.PASSING_DOUBLE_YELLOW,
+}
+_BROKEN = {
+    RoadLineType.BROKEN_SINGLE_WHITE,
+    RoadLineType.BROKEN_SINGLE_YELLOW,
+    RoadLineType.BROKEN_DOUBLE_YELLOW,
+}
+_DOUBLE = {
+    RoadLineType.SOLID_DOUBLE_WHITE,
+    RoadLineType.BROKEN_DOUBLE_YELLOW,
+    RoadLineType.SOLID_DOUBLE_YELLOW,
+    RoadLineType.PASSING_DOUBLE_YELLOW,
+}
 
 
 def _np(x: torch.Tensor | np.ndarray) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
-def agent_states(scn: Scenario, traj: torch.Tensor | np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def agent_states(
+    scn: Scenario, traj: torch.Tensor | np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(xy [A, 91, 2], heading [A, 91], valid [A, 91]) of scene 0: the log, or ``traj`` spliced in."""
     a = scn.agents
     xy, head, valid = _np(a.xy[0]).astype(np.float64), _np(a.heading[0]).astype(np.float64), _np(a.valid[0])
@@ -63,7 +88,7 @@ def agent_states(scn: Scenario, traj: torch.Tensor | np.ndarray | None = None
     xy[:, first:] = np.where(sim[:, None, None], tr[..., :2], xy[:, first:])
     head[:, first:] = np.where(sim[:, None], tr[..., 2], head[:, first:])
     future = np.zeros_like(valid)
-    future[:, CURRENT_INDEX + 1:] = True
+    future[:, CURRENT_INDEX + 1 :] = True
     valid = np.where(future, sim[:, None], valid)
     return xy, head, valid
 
@@ -81,16 +106,25 @@ def _polylines(scn: Scenario) -> list[tuple[int, int, np.ndarray]]:
     out = []
     for p in np.flatnonzero(_np(m.valid[0])):
         s, n = int(m.start[0, p]), int(m.length[0, p])
-        out.append((int(m.kind[0, p]), int(m.type[0, p]), pts[s:s + n]))
+        out.append((int(m.kind[0, p]), int(m.type[0, p]), pts[s : s + n]))
     return out
 
 
 class SceneView:
     """A scene drawn into one Axes; ``update(t)`` moves the agents to step t (0..90)."""
 
-    def __init__(self, ax: Axes, scn: Scenario, traj: torch.Tensor | np.ndarray | None = None, *,
-                 radius: float = 60.0, centre: np.ndarray | None = None, title: str | None = None,
-                 trail: int = 10, legend: bool = True) -> None:
+    def __init__(
+        self,
+        ax: Axes,
+        scn: Scenario,
+        traj: torch.Tensor | np.ndarray | None = None,
+        *,
+        radius: float = 60.0,
+        centre: np.ndarray | None = None,
+        title: str | None = None,
+        trail: int = 10,
+        legend: bool = True,
+    ) -> None:
         if scn.num_scenes != 1:
             raise ValueError(f"SceneView draws one scene; got a batch of {scn.num_scenes} (use scn.scene(i))")
         self.ax, self.scn, self.trail = ax, scn, trail
@@ -101,8 +135,13 @@ class SceneView:
         self.is_sdc, self.pred = _np(a.is_sdc[0]), _np(a.to_predict[0])
         if centre is None:
             sdc = int(scn.sdc_index[0])
-            centre = self.xy[sdc, CURRENT_INDEX] if sdc >= 0 and self.valid[sdc, CURRENT_INDEX] else \
-                self.xy[self.valid].mean(0) if self.valid.any() else np.zeros(2)
+            centre = (
+                self.xy[sdc, CURRENT_INDEX]
+                if sdc >= 0 and self.valid[sdc, CURRENT_INDEX]
+                else self.xy[self.valid].mean(0)
+                if self.valid.any()
+                else np.zeros(2)
+            )
         self.centre = np.asarray(centre, dtype=np.float64)
         ax.set_facecolor(BACKGROUND)
         ax.set_xlim(-radius, radius)
@@ -126,10 +165,18 @@ class SceneView:
         ax.add_collection(self.trails)
         ax.add_collection(self.boxes)
         ax.add_collection(self.noses)
-        self.pred_marks = ax.scatter([], [], s=22, marker="*", c="#ffe000", edgecolors="black", linewidths=0.4,
-                                     zorder=8)
-        self.clock = ax.text(0.02, 0.97, "", transform=ax.transAxes, fontsize=8, va="top",
-                             bbox=dict(facecolor="white", alpha=0.7, lw=0))
+        self.pred_marks = ax.scatter(
+            [], [], s=22, marker="*", c="#ffe000", edgecolors="black", linewidths=0.4, zorder=8
+        )
+        self.clock = ax.text(
+            0.02,
+            0.97,
+            "",
+            transform=ax.transAxes,
+            fontsize=8,
+            va="top",
+            bbox=dict(facecolor="white", alpha=0.7, lw=0),
+        )
         if legend:
             self._legend()
         self.dynamic = [self.boxes, self.noses, self.trails, self.pred_marks, self.clock]
@@ -149,10 +196,16 @@ class SceneView:
             elif kind == MapKind.ROAD_LINE:
                 lines.setdefault(typ, []).append(p)
             elif kind in (MapKind.CROSSWALK, MapKind.SPEED_BUMP, MapKind.DRIVEWAY) and len(p) >= 3:
-                style = {MapKind.CROSSWALK: ("white", "////"), MapKind.SPEED_BUMP: ("#c49c00", "xx"),
-                         MapKind.DRIVEWAY: ("#9e9e9e", "..")}[kind]
-                ax.add_patch(Polygon(p, closed=True, facecolor="none", edgecolor=style[0], hatch=style[1],
-                                     lw=0.6, zorder=2))
+                style = {
+                    MapKind.CROSSWALK: ("white", "////"),
+                    MapKind.SPEED_BUMP: ("#c49c00", "xx"),
+                    MapKind.DRIVEWAY: ("#9e9e9e", ".."),
+                }[kind]
+                ax.add_patch(
+                    Polygon(
+                        p, closed=True, facecolor="none", edgecolor=style[0], hatch=style[1], lw=0.6, zorder=2
+                    )
+                )
             elif kind == MapKind.STOP_SIGN:
                 stops.append(p[0])
         ax.add_collection(LineCollection(lanes, colors="#9a9a9a", linewidths=0.5, zorder=1))
@@ -164,27 +217,50 @@ class SceneView:
         ax.add_collection(LineCollection(edges, colors="black", linewidths=1.2, zorder=3))
         if stops:
             s = np.array(stops)
-            ax.scatter(s[:, 0], s[:, 1], marker="8", s=40, c="#c00000", edgecolors="white", linewidths=0.8, zorder=4)
+            ax.scatter(
+                s[:, 0], s[:, 1], marker="8", s=40, c="#c00000", edgecolors="white", linewidths=0.8, zorder=4
+            )
         sig = self.scn.signals
         rows = np.flatnonzero(_np(sig.mask[0]))
         self.sig_state, self.sig_valid = _np(sig.state[0])[rows], _np(sig.valid[0])[rows]
         pts = _np(sig.stop_point[0, :, :2])[rows].astype(np.float64) - c
-        self.signals = ax.scatter(pts[:, 0], pts[:, 1], s=28, marker="s", edgecolors="black", linewidths=0.5,
-                                  zorder=4) if len(rows) else None
+        self.signals = (
+            ax.scatter(pts[:, 0], pts[:, 1], s=28, marker="s", edgecolors="black", linewidths=0.5, zorder=4)
+            if len(rows)
+            else None
+        )
 
     def _scale_bar(self, radius: float) -> None:
         length = 10.0 if radius <= 80 else 50.0
         x0, y0 = -radius * 0.92, -radius * 0.92
         self.ax.plot([x0, x0 + length], [y0, y0], color="black", lw=2.5, zorder=9, solid_capstyle="butt")
-        self.ax.text(x0 + length / 2, y0 + radius * 0.025, f"{length:.0f} m", ha="center", va="bottom",
-                     fontsize=7, zorder=9)
+        self.ax.text(
+            x0 + length / 2,
+            y0 + radius * 0.025,
+            f"{length:.0f} m",
+            ha="center",
+            va="bottom",
+            fontsize=7,
+            zorder=9,
+        )
 
     def _legend(self) -> None:
-        handles = [Patch(facecolor=KIND_COLOR[k], edgecolor="#202020", label=k.name.lower())
-                   for k in (AgentKind.VEHICLE, AgentKind.PEDESTRIAN, AgentKind.CYCLIST)]
-        handles += [Patch(facecolor=SDC_COLOR, edgecolor="black", label="SDC"),
-                    Line2D([], [], marker="*", color="none", markerfacecolor="#ffe000", markeredgecolor="black",
-                           label="to predict")]
+        handles = [
+            Patch(facecolor=KIND_COLOR[k], edgecolor="#202020", label=k.name.lower())
+            for k in (AgentKind.VEHICLE, AgentKind.PEDESTRIAN, AgentKind.CYCLIST)
+        ]
+        handles += [
+            Patch(facecolor=SDC_COLOR, edgecolor="black", label="SDC"),
+            Line2D(
+                [],
+                [],
+                marker="*",
+                color="none",
+                markerfacecolor="#ffe000",
+                markeredgecolor="black",
+                label="to predict",
+            ),
+        ]
         self.ax.legend(handles=handles, loc="upper right", fontsize=6, framealpha=0.8)
 
     # ---- dynamic layer ------------------------------------------------------------------
@@ -202,15 +278,15 @@ class SceneView:
         front = xy + np.stack([np.cos(h), np.sin(h)], -1) * (self.size[vis, 0:1] / 2)
         mid = xy + np.stack([np.cos(h), np.sin(h)], -1) * (self.size[vis, 0:1] / 6)
         self.noses.set_segments(list(np.stack([mid, front], 1)))
+        # Trails: the contiguous valid run ending at t (never bridging a gap), at most `trail` steps.
         lo = max(0, t - self.trail)
-        segs, colors = [], []
-        for i in vis:
-            ok = self.valid[i, lo:t + 1]
-            if ok.sum() >= 2:
-                segs.append(self.xy[i, lo:t + 1][ok] - self.centre)
-                colors.append(self.fill[i])
-        self.trails.set_segments(segs)
-        self.trails.set_color(colors)
+        win = self.valid[vis, lo : t + 1]  # [n, L]
+        steps = np.arange(win.shape[1])
+        first = np.where(~win, steps, -1).max(1) + 1  # [n] first step of the run ending at t
+        take = np.maximum(steps[None], first[:, None])
+        trail = np.take_along_axis(self.xy[vis, lo : t + 1], take[..., None], 1) - self.centre
+        self.trails.set_segments(list(trail))
+        self.trails.set_color([self.fill[i] for i in vis])
         marks = vis[self.pred[vis]]
         self.pred_marks.set_offsets(self.xy[marks, t] - self.centre if len(marks) else np.zeros((0, 2)))
         self.clock.set_text(f"t = {(t - CURRENT_INDEX) * DT:+.1f} s  (step {t})")
@@ -222,8 +298,13 @@ class SceneView:
         return artists
 
 
-def render_frame(scn: Scenario, t: int = CURRENT_INDEX, traj: torch.Tensor | np.ndarray | None = None,
-                 ax: Axes | None = None, **kw) -> Axes:
+def render_frame(
+    scn: Scenario,
+    t: int = CURRENT_INDEX,
+    traj: torch.Tensor | np.ndarray | None = None,
+    ax: Axes | None = None,
+    **kw,
+) -> Axes:
     """Draw scene 0 of ``scn`` at step t into ``ax`` (a new 7x7 inch figure if None); returns the Axes.
     Keyword arguments go to ``SceneView`` (radius, centre, title, trail, legend)."""
     if ax is None:
@@ -234,8 +315,9 @@ def render_frame(scn: Scenario, t: int = CURRENT_INDEX, traj: torch.Tensor | np.
     return ax
 
 
-def save_png(scn: Scenario, out: str, t: int = CURRENT_INDEX, traj: torch.Tensor | np.ndarray | None = None,
-             **kw) -> None:
+def save_png(
+    scn: Scenario, out: str, t: int = CURRENT_INDEX, traj: torch.Tensor | np.ndarray | None = None, **kw
+) -> None:
     """Render one frame to a PNG file (written atomically)."""
     import io
 

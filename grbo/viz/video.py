@@ -35,18 +35,28 @@ def _panels(traj: torch.Tensor | np.ndarray | None) -> list:
     raise ValueError(f"traj has shape {arr.shape}; expected [A, T, 3] or [G, A, T, 3]")
 
 
-def animation_frames(scn: Scenario, traj: torch.Tensor | np.ndarray | None = None, *,
-                     titles: Sequence[str] | None = None, steps: Sequence[int] | None = None,
-                     panel_size: float = 5.0, dpi: int = 80, **view_kw) -> list[np.ndarray]:
+def animation_frames(
+    scn: Scenario,
+    traj: torch.Tensor | np.ndarray | None = None,
+    *,
+    titles: Sequence[str] | None = None,
+    steps: Sequence[int] | None = None,
+    panel_size: float = 5.0,
+    dpi: int = 80,
+    **view_kw,
+) -> list[np.ndarray]:
     """RGB frames [H, W, 3] uint8, one per step (default all 91). ``traj`` None (log), [A, T, 3]
     or [G, A, T, 3] / a list of [A, T, 3] (G panels side by side; an entry None shows the log)."""
     panels = _panels(traj)
     if titles is not None and len(titles) != len(panels):
         raise ValueError(f"{len(titles)} titles for {len(panels)} panels")
-    fig, axes = plt.subplots(1, len(panels), figsize=(panel_size * len(panels), panel_size), dpi=dpi,
-                             squeeze=False)
-    views = [SceneView(ax, scn, tr, title=(titles[g] if titles else None), legend=(g == 0), **view_kw)
-             for g, (ax, tr) in enumerate(zip(axes[0], panels))]
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(panel_size * len(panels), panel_size), dpi=dpi, squeeze=False
+    )
+    views = [
+        SceneView(ax, scn, tr, title=(titles[g] if titles else None), legend=(g == 0), **view_kw)
+        for g, (ax, tr) in enumerate(zip(axes[0], panels))
+    ]
     fig.tight_layout()
     # Blitting: render the static layer (map, axes, legend) once, then per frame only the agents.
     dynamic = [a for v in views for a in v.dynamic]
@@ -57,7 +67,7 @@ def animation_frames(scn: Scenario, traj: torch.Tensor | np.ndarray | None = Non
     for art in dynamic:
         art.set_visible(True)
     frames = []
-    for t in (range(NUM_STEPS) if steps is None else steps):
+    for t in range(NUM_STEPS) if steps is None else steps:
         fig.canvas.restore_region(background)
         for v in views:
             for art in v.update(t):
@@ -84,8 +94,9 @@ def write_frames(frames: list[np.ndarray], out: str | os.PathLike, fps: float = 
 
             h, w = frames[0].shape[:2]
             even = [f[: h - h % 2, : w - w % 2] for f in frames]  # yuv420p needs even sizes
-            with imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7,
-                                    macro_block_size=1) as wr:
+            with imageio.get_writer(
+                tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7, macro_block_size=1
+            ) as wr:
                 for f in even:
                     wr.append_data(f)
         os.replace(tmp, out)
@@ -101,12 +112,27 @@ def _write_gif(path: str, frames: list[np.ndarray], fps: float) -> None:
     from PIL import Image
 
     images = [Image.fromarray(f).quantize(colors=255, method=Image.Quantize.FASTOCTREE) for f in frames]
-    images[0].save(path, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000 / fps)),
-                   loop=0, optimize=False, disposal=1)
+    images[0].save(
+        path,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        duration=int(round(1000 / fps)),
+        loop=0,
+        optimize=False,
+        disposal=1,
+    )
 
 
-def render_animation(scn: Scenario, out: str | os.PathLike, traj: torch.Tensor | np.ndarray | None = None, *,
-                     titles: Sequence[str] | None = None, fps: float = 1.0 / DT, **kw) -> Path:
+def render_animation(
+    scn: Scenario,
+    out: str | os.PathLike,
+    traj: torch.Tensor | np.ndarray | None = None,
+    *,
+    titles: Sequence[str] | None = None,
+    fps: float = 1.0 / DT,
+    **kw,
+) -> Path:
     """Animate scene 0 over all 91 steps into ``out`` (.gif / .mp4). See ``animation_frames``."""
     return write_frames(animation_frames(scn, traj, titles=titles, **kw), out, fps=fps)
 

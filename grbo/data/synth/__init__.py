@@ -54,8 +54,10 @@ def generate_scene(seed: int, index: int = 0, **options: object) -> Scenario:
         scn = _attempt(rng, scenario_id(seed, index), options)
         if scn is not None:
             return scn
-    raise RuntimeError(f"generate_scene(seed={seed}, index={index}): no scene with a moving SDC "
-                       f"after {MAX_ATTEMPTS} attempts (options {options})")
+    raise RuntimeError(
+        f"generate_scene(seed={seed}, index={index}): no scene with a moving SDC "
+        f"after {MAX_ATTEMPTS} attempts (options {options})"
+    )
 
 
 def generate(num: int, seed: int, **options: object) -> Iterator[Scenario]:
@@ -65,13 +67,20 @@ def generate(num: int, seed: int, **options: object) -> Iterator[Scenario]:
 
 
 def _attempt(rng: np.random.Generator, sid: str, options: dict) -> Scenario | None:
-    net = build_network(rng, four_way_prob=float(options.get("four_way_prob", 0.65)),
-                        control=options.get("control"))  # type: ignore[arg-type]
+    net = build_network(
+        rng, four_way_prob=float(options.get("four_way_prob", 0.65)), control=options.get("control")
+    )  # type: ignore[arg-type]
     routes = build_routes(net)
     warmup = int(round(float(options.get("warmup_s", 10.0)) / DT))
     total = warmup + NUM_STEPS
-    pool = sample_pool(net, routes, total, rng, density=float(options.get("density", 1.0)),
-                       cyclist_prob=float(options.get("cyclist_prob", 0.07)))
+    pool = sample_pool(
+        net,
+        routes,
+        total,
+        rng,
+        density=float(options.get("density", 1.0)),
+        cyclist_prob=float(options.get("cyclist_prob", 0.07)),
+    )
     drivers = sample_drivers(pool.kind, net.speed_limit, rng)
     gate, stop_rule, prio, conn_state = junction_rules(net, routes, total, rng)
     sim = Simulator(routes, pool, drivers, gate, stop_rule, prio, rng)

@@ -30,8 +30,12 @@ def overlap_pairs(scn: Scenario) -> np.ndarray:
     valid = a.valid[0].numpy()
     size = a.size[0].numpy().astype(np.float64)
     n, t = valid.shape
-    cor = _corners(xy, h, np.broadcast_to(size[:, None, 0], (n, t)), np.broadcast_to(size[:, None, 1], (n, t)))
-    axes = np.stack([np.stack([np.cos(h), np.sin(h)], -1), np.stack([-np.sin(h), np.cos(h)], -1)], -2)  # [A, T, 2, 2]
+    cor = _corners(
+        xy, h, np.broadcast_to(size[:, None, 0], (n, t)), np.broadcast_to(size[:, None, 1], (n, t))
+    )
+    axes = np.stack(
+        [np.stack([np.cos(h), np.sin(h)], -1), np.stack([-np.sin(h), np.cos(h)], -1)], -2
+    )  # [A, T, 2, 2]
     # Project every box's corners on every box's two axes: [A(axis owner), A(box), T, 2, 4].
     proj = np.einsum("itkd,jtcd->ijtkc", axes, cor)
     lo, hi = proj.min(-1), proj.max(-1)

@@ -37,8 +37,9 @@ def offset(pts: np.ndarray, dist: float) -> np.ndarray:
     return pts + dist * normal
 
 
-def bezier(p0: np.ndarray, h0: float, p3: np.ndarray, h3: float, step: float = 0.5,
-           tension: float = 0.38) -> np.ndarray:
+def bezier(
+    p0: np.ndarray, h0: float, p3: np.ndarray, h3: float, step: float = 0.5, tension: float = 0.38
+) -> np.ndarray:
     """Cubic Bezier from p0 leaving with heading h0 to p3 arriving with heading h3 (radians).
 
     Control arms are ``tension`` times the chord, which for a 90 degree turn is close to a circular
@@ -49,12 +50,13 @@ def bezier(p0: np.ndarray, h0: float, p3: np.ndarray, h3: float, step: float = 0
     p1 = p0 + c * np.array([np.cos(h0), np.sin(h0)])
     p2 = p3 - c * np.array([np.cos(h3), np.sin(h3)])
     u = np.linspace(0.0, 1.0, max(int(chord / step) * 3, 8))[:, None]
-    raw = (1 - u) ** 3 * p0 + 3 * (1 - u) ** 2 * u * p1 + 3 * (1 - u) * u ** 2 * p2 + u ** 3 * p3
+    raw = (1 - u) ** 3 * p0 + 3 * (1 - u) ** 2 * u * p1 + 3 * (1 - u) * u**2 * p2 + u**3 * p3
     return resample(raw, step)
 
 
-def arm_reference(start: np.ndarray, heading: float, length: float, curve_at: float,
-                  curvature: float, step: float = 1.0) -> np.ndarray:
+def arm_reference(
+    start: np.ndarray, heading: float, length: float, curve_at: float, curvature: float, step: float = 1.0
+) -> np.ndarray:
     """A road arm's reference line: straight for ``curve_at`` metres, then a constant-curvature arc.
 
     start [2], heading radians, curvature 1/m (positive bends left). Returns [K, 2] at ``step``.
@@ -71,6 +73,10 @@ def closed_box(centre: np.ndarray, heading: float, half_len: float, half_wid: fl
     """A closed rectangle polygon (5 points, first repeated) around centre, axis along heading."""
     c, s = np.cos(heading), np.sin(heading)
     u, v = np.array([c, s]), np.array([-s, c])
-    corners = [centre + u * half_len + v * half_wid, centre - u * half_len + v * half_wid,
-               centre - u * half_len - v * half_wid, centre + u * half_len - v * half_wid]
+    corners = [
+        centre + u * half_len + v * half_wid,
+        centre - u * half_len + v * half_wid,
+        centre - u * half_len - v * half_wid,
+        centre + u * half_len - v * half_wid,
+    ]
     return np.array(corners + corners[:1])

@@ -24,18 +24,32 @@ def _arrivals(rate: float, horizon: float, rng: np.random.Generator, min_gap: fl
 def sample_sizes(kind: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Box length, width, height (m) by type. kind [N] -> [N, 3]."""
     n = len(kind)
-    car = np.stack([np.clip(rng.normal(4.7, 0.35, n), 3.8, 5.6), np.clip(rng.normal(1.95, 0.1, n), 1.7, 2.2),
-                    rng.uniform(1.45, 1.9, n)], 1)
+    car = np.stack(
+        [
+            np.clip(rng.normal(4.7, 0.35, n), 3.8, 5.6),
+            np.clip(rng.normal(1.95, 0.1, n), 1.7, 2.2),
+            rng.uniform(1.45, 1.9, n),
+        ],
+        1,
+    )
     big = rng.random(n) < 0.05
-    car[big] = np.stack([rng.uniform(7.0, 11.0, n), rng.uniform(2.4, 2.6, n), rng.uniform(2.8, 3.4, n)], 1)[big]
+    car[big] = np.stack([rng.uniform(7.0, 11.0, n), rng.uniform(2.4, 2.6, n), rng.uniform(2.8, 3.4, n)], 1)[
+        big
+    ]
     ped = np.stack([rng.uniform(0.45, 0.8, n), rng.uniform(0.45, 0.8, n), rng.uniform(1.5, 1.9, n)], 1)
     cyc = np.stack([rng.uniform(1.6, 1.95, n), rng.uniform(0.6, 0.85, n), rng.uniform(1.5, 1.8, n)], 1)
     out = np.where((kind == AgentKind.PEDESTRIAN)[:, None], ped, car)
     return np.where((kind == AgentKind.CYCLIST)[:, None], cyc, out)
 
 
-def sample_pool(net: Network, routes: Routes, total_steps: int, rng: np.random.Generator,
-                density: float = 1.0, cyclist_prob: float = 0.07) -> Pool:
+def sample_pool(
+    net: Network,
+    routes: Routes,
+    total_steps: int,
+    rng: np.random.Generator,
+    density: float = 1.0,
+    cyclist_prob: float = 0.07,
+) -> Pool:
     """Vehicles/cyclists per entry lane, pedestrians per crosswalk and sidewalk, parked cars."""
     horizon = total_steps * DT
     rho = density * rng.uniform(0.85, 1.4)
@@ -61,7 +75,9 @@ def sample_pool(net: Network, routes: Routes, total_steps: int, rng: np.random.G
         for t in _arrivals(rate, horizon, rng, 2.0):
             rows.append((int(AgentKind.PEDESTRIAN), int(r), int(t / DT), 0.0, 0.0))
         if routes.kind[r] == SIDEWALK and rng.random() < 0.15 * rho:
-            rows.append((int(AgentKind.PEDESTRIAN), int(r), 0, float(rng.uniform(1, routes.length[r] - 1)), 1.2))
+            rows.append(
+                (int(AgentKind.PEDESTRIAN), int(r), 0, float(rng.uniform(1, routes.length[r] - 1)), 1.2)
+            )
     parked = _parked(net, rng)
     kind = np.array([r[0] for r in rows] + [int(AgentKind.VEHICLE)] * len(parked), dtype=np.int64)
     route = np.array([r[1] for r in rows] + [-1] * len(parked), dtype=np.int64)
@@ -69,16 +85,27 @@ def sample_pool(net: Network, routes: Routes, total_steps: int, rng: np.random.G
     s_init = np.array([r[3] for r in rows] + [1.0] * len(parked))
     v_init = np.array([r[4] for r in rows] + [0.0] * len(parked))
     ped = kind == AgentKind.PEDESTRIAN
-    d_mean = np.where(ped, np.clip(rng.normal(-0.95, 0.2, len(kind)), -1.4, -0.6), rng.normal(0, 0.12, len(kind)))
+    d_mean = np.where(
+        ped, np.clip(rng.normal(-0.95, 0.2, len(kind)), -1.4, -0.6), rng.normal(0, 0.12, len(kind))
+    )
     d_mean = np.where(kind == AgentKind.CYCLIST, -1.0 + rng.normal(0, 0.1, len(kind)), d_mean)
     pose = np.zeros((len(kind), 3))
     if parked:
-        pose[-len(parked):] = np.array(parked)
+        pose[-len(parked) :] = np.array(parked)
     size = sample_sizes(kind, rng)
-    size[-len(parked):, 0] = np.minimum(size[-len(parked):, 0], 5.4) if parked else size[-len(parked):, 0]
+    if parked:  # no trucks in parking strips
+        size[-len(parked) :] = np.minimum(size[-len(parked) :], [5.4, 2.1, 2.0])
     order = np.argsort(step, kind="stable")  # spawn queues are first-come-first-served
-    return Pool(kind[order], size[order], route[order], step[order], s_init[order], v_init[order],
-                d_mean[order], pose[order])
+    return Pool(
+        kind[order],
+        size[order],
+        route[order],
+        step[order],
+        s_init[order],
+        v_init[order],
+        d_mean[order],
+        pose[order],
+    )
 
 
 def _parked(net: Network, rng: np.random.Generator) -> list[tuple[float, float, float]]:
@@ -99,8 +126,9 @@ def _parked(net: Network, rng: np.random.Generator) -> list[tuple[float, float, 
     return out
 
 
-def junction_rules(net: Network, routes: Routes, total_steps: int,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def junction_rules(
+    net: Network, routes: Routes, total_steps: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """-> (gate_state [R, S] SignalState, stop_rule [R] bool, prio [R, R] bool, conn_state [C, S]).
 
     ``prio[r, q]``: route q must yield to route r. Pedestrians on crosswalks have priority over
@@ -116,8 +144,12 @@ def junction_rules(net: Network, routes: Routes, total_steps: int,
         conn_state = signal_states(net, times, rng)
         gate[veh] = conn_state[routes.connector[veh]]
         for r in np.flatnonzero(routes.kind == CROSSING):
-            red = (conn_state[[c.arm_in == routes.arm_in[r] for c in net.connectors]] == SignalState.STOP).all(0)
-            gate[r] = np.where(_remaining(red) * DT > routes.length[r] / 1.1, SignalState.GO, SignalState.STOP)
+            red = (
+                conn_state[[c.arm_in == routes.arm_in[r] for c in net.connectors]] == SignalState.STOP
+            ).all(0)
+            gate[r] = np.where(
+                _remaining(red) * DT > routes.length[r] / 1.1, SignalState.GO, SignalState.STOP
+            )
     major = np.array([net.arms[a].major if a >= 0 else False for a in routes.arm_in])
     stop_rule = veh & {"all_way_stop": True, "two_way_stop": ~major}.get(net.control, np.zeros(r_count, bool))
     rank = np.where(routes.movement == LEFT, 1, 2)

@@ -50,14 +50,23 @@ def _velocity(xy: np.ndarray, valid: np.ndarray, speed: np.ndarray, heading: np.
     return np.where(valid[..., None], vel, 0.0)
 
 
-def _to_predict(valid: np.ndarray, xy: np.ndarray, kind: np.ndarray, turning: np.ndarray, moving: np.ndarray,
-                sdc: int, rng: np.random.Generator) -> np.ndarray:
+def _to_predict(
+    valid: np.ndarray,
+    xy: np.ndarray,
+    kind: np.ndarray,
+    turning: np.ndarray,
+    moving: np.ndarray,
+    sdc: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """Up to 8 interesting agents (bool [A]) near the SDC, as WOMD's tracks_to_predict."""
     ok = valid[:, CURRENT_INDEX] & (valid[:, CURRENT_INDEX:].mean(1) > 0.8)
     ok[sdc] = False
     dist = np.linalg.norm(xy[:, CURRENT_INDEX] - xy[sdc, CURRENT_INDEX], axis=1)
     ok &= dist < 45.0
-    score = -dist + 15.0 * moving + 10.0 * turning + 8.0 * (kind != AgentKind.VEHICLE) + rng.normal(0, 4, len(ok))
+    score = (
+        -dist + 15.0 * moving + 10.0 * turning + 8.0 * (kind != AgentKind.VEHICLE) + rng.normal(0, 4, len(ok))
+    )
     idx = np.flatnonzero(ok)
     idx = idx[np.argsort(-score[idx])][: int(rng.integers(2, 9))]
     out = np.zeros(len(ok), bool)
@@ -81,8 +90,16 @@ def _of_interest(valid: np.ndarray, xy: np.ndarray, pick: np.ndarray, rng: np.ra
     return out
 
 
-def record(net: Network, routes: Routes, pool: Pool, tr: Tracks, conn_state: np.ndarray, sdc: int,
-           scenario_id: str, rng: np.random.Generator) -> Scenario:
+def record(
+    net: Network,
+    routes: Routes,
+    pool: Pool,
+    tr: Tracks,
+    conn_state: np.ndarray,
+    sdc: int,
+    scenario_id: str,
+    rng: np.random.Generator,
+) -> Scenario:
     """Build the B = 1 Scenario. conn_state [C, NUM_STEPS] are connector signal states per step."""
     radius = rng.uniform(65.0, 95.0)
     near = np.linalg.norm(tr.xy - tr.xy[sdc][None], axis=-1) < radius
@@ -112,14 +129,27 @@ def record(net: Network, routes: Routes, pool: Pool, tr: Tracks, conn_state: np.
     ids = rng.choice(np.arange(1, 4000), size=len(keep), replace=False)
     a = len(keep)
     agents = AgentTracks(
-        xyz=_t(xyz, torch.float32), heading=_t(heading, torch.float32), velocity=_t(vel, torch.float32),
-        valid=_t(valid, torch.bool), size=_t(size, torch.float32), kind=_t(kind, torch.int64),
-        object_id=_t(ids, torch.int64), is_sdc=_t(np.arange(a) == a - 1, torch.bool),
-        to_predict=_t(pred, torch.bool), of_interest=_t(interest, torch.bool), mask=_t(np.ones(a, bool), torch.bool))
+        xyz=_t(xyz, torch.float32),
+        heading=_t(heading, torch.float32),
+        velocity=_t(vel, torch.float32),
+        valid=_t(valid, torch.bool),
+        size=_t(size, torch.float32),
+        kind=_t(kind, torch.int64),
+        object_id=_t(ids, torch.int64),
+        is_sdc=_t(np.arange(a) == a - 1, torch.bool),
+        to_predict=_t(pred, torch.bool),
+        of_interest=_t(interest, torch.bool),
+        mask=_t(np.ones(a, bool), torch.bool),
+    )
     mp, fid = _map(net, to_scene, ground, rng)
     sig = _signals(net, conn_state, mp, fid, to_scene, ground)
-    return Scenario((scenario_id,), agents, mp, sig, {"source": "grbo.synth", "control": net.control,
-                                                      "num_arms": len(net.arms)})
+    return Scenario(
+        (scenario_id,),
+        agents,
+        mp,
+        sig,
+        {"source": "grbo.synth", "control": net.control, "num_arms": len(net.arms)},
+    )
 
 
 def _t(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
@@ -142,27 +172,45 @@ def _map(net: Network, to_scene, ground, rng: np.random.Generator) -> tuple[MapP
     fid = int(rng.integers(100, 900)) + np.arange(len(feats))
     links = np.array(net.links, dtype=np.int64).reshape(-1, 3)
     mp = MapPolylines(
-        points=_t(pts, torch.float32), point_dir=_t(d, torch.float32), point_polyline=_t(owner, torch.int64),
-        point_valid=_t(np.ones(len(pts), bool), torch.bool), kind=_t([f.kind for f in feats], torch.int64),
-        type=_t([f.type for f in feats], torch.int64), feature_id=_t(fid, torch.int64), start=_t(start, torch.int64),
-        length=_t(lens, torch.int64), speed_limit=_t([f.speed_limit for f in feats], torch.float32),
-        valid=_t(np.ones(len(feats), bool), torch.bool), links=_t(links, torch.int64),
-        link_valid=_t(np.ones(len(links), bool), torch.bool))
+        points=_t(pts, torch.float32),
+        point_dir=_t(d, torch.float32),
+        point_polyline=_t(owner, torch.int64),
+        point_valid=_t(np.ones(len(pts), bool), torch.bool),
+        kind=_t([f.kind for f in feats], torch.int64),
+        type=_t([f.type for f in feats], torch.int64),
+        feature_id=_t(fid, torch.int64),
+        start=_t(start, torch.int64),
+        length=_t(lens, torch.int64),
+        speed_limit=_t([f.speed_limit for f in feats], torch.float32),
+        valid=_t(np.ones(len(feats), bool), torch.bool),
+        links=_t(links, torch.int64),
+        link_valid=_t(np.ones(len(links), bool), torch.bool),
+    )
     return mp, fid
 
 
-def _signals(net: Network, conn_state: np.ndarray, mp: MapPolylines, fid: np.ndarray, to_scene,
-             ground) -> TrafficSignals:
+def _signals(
+    net: Network, conn_state: np.ndarray, mp: MapPolylines, fid: np.ndarray, to_scene, ground
+) -> TrafficSignals:
     if net.control != "signal":
         z = np.zeros((0,))
-        return TrafficSignals(lane=_t(z, torch.int64), lane_id=_t(z, torch.int64),
-                              state=_t(np.zeros((0, NUM_STEPS)), torch.int64),
-                              valid=_t(np.zeros((0, NUM_STEPS), bool), torch.bool),
-                              stop_point=_t(np.zeros((0, 3)), torch.float32), mask=_t(z, torch.bool))
+        return TrafficSignals(
+            lane=_t(z, torch.int64),
+            lane_id=_t(z, torch.int64),
+            state=_t(np.zeros((0, NUM_STEPS)), torch.int64),
+            valid=_t(np.zeros((0, NUM_STEPS), bool), torch.bool),
+            stop_point=_t(np.zeros((0, 3)), torch.float32),
+            mask=_t(z, torch.bool),
+        )
     lanes = np.array([c.feature for c in net.connectors])
     first = np.stack([net.features[f].pts[0] for f in lanes])
     stop = np.concatenate([to_scene(first), ground(first)[:, None]], 1)
     assert all(net.features[f].kind == MapKind.LANE for f in lanes)
-    return TrafficSignals(lane=_t(lanes, torch.int64), lane_id=_t(fid[lanes], torch.int64),
-                          state=_t(conn_state, torch.int64), valid=_t(np.ones(conn_state.shape, bool), torch.bool),
-                          stop_point=_t(stop, torch.float32), mask=_t(np.ones(len(lanes), bool), torch.bool))
+    return TrafficSignals(
+        lane=_t(lanes, torch.int64),
+        lane_id=_t(fid[lanes], torch.int64),
+        state=_t(conn_state, torch.int64),
+        valid=_t(np.ones(conn_state.shape, bool), torch.bool),
+        stop_point=_t(stop, torch.float32),
+        mask=_t(np.ones(len(lanes), bool), torch.bool),
+    )

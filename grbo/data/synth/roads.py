@@ -19,8 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from grbo.constants import LaneType, LinkKind, MapKind, RoadEdgeType, RoadLineType
-from grbo.data.synth.polyline import (arc_length, arm_reference, bezier, closed_box, offset, resample,
-                                      tangents)
+from grbo.data.synth.polyline import arc_length, arm_reference, bezier, closed_box, offset, resample, tangents
 
 LANE_WIDTH = 3.6
 MAP_STEP = 0.5  # metres between map points (as in WOMD)
@@ -76,8 +75,9 @@ class Network:
     phase_group: np.ndarray  # [num_arms] int, signal phase group of each arm (0 / 1)
 
 
-def build_network(rng: np.random.Generator, *, four_way_prob: float = 0.65,
-                  control: str | None = None) -> Network:
+def build_network(
+    rng: np.random.Generator, *, four_way_prob: float = 0.65, control: str | None = None
+) -> Network:
     """Sample a junction network. ``control`` forces one of CONTROLS (default: random)."""
     four = rng.random() < four_way_prob
     base = np.array([0.0, 0.5, 1.0, 1.5]) * np.pi
@@ -200,11 +200,19 @@ def _add_lines_and_edges(net: Network) -> None:
     for a in net.arms:
         _add(net, MapKind.ROAD_LINE, RoadLineType.SOLID_DOUBLE_YELLOW, resample(a.ref, MAP_STEP))
         for k in range(1, a.n_out):
-            _add(net, MapKind.ROAD_LINE, RoadLineType.BROKEN_SINGLE_WHITE,
-                 resample(offset(a.ref, -k * LANE_WIDTH), MAP_STEP))
+            _add(
+                net,
+                MapKind.ROAD_LINE,
+                RoadLineType.BROKEN_SINGLE_WHITE,
+                resample(offset(a.ref, -k * LANE_WIDTH), MAP_STEP),
+            )
         for k in range(1, a.n_in):
-            _add(net, MapKind.ROAD_LINE, RoadLineType.BROKEN_SINGLE_WHITE,
-                 resample(offset(a.ref, k * LANE_WIDTH), MAP_STEP))
+            _add(
+                net,
+                MapKind.ROAD_LINE,
+                RoadLineType.BROKEN_SINGLE_WHITE,
+                resample(offset(a.ref, k * LANE_WIDTH), MAP_STEP),
+            )
         u = np.array([np.cos(a.angle), np.sin(a.angle)])
         throat = np.stack([u * net.core_radius, a.ref[0]])
         full = np.concatenate([resample(throat, 1.0)[:-1], a.ref])

@@ -55,22 +55,60 @@ def build_routes(net: Network) -> Routes:
         lens = [arc_length(p)[-1] for p in polys]
         offs = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
         pts = np.concatenate([polys[0]] + [p[1:] for p in polys[1:]])
-        rows.append(dict(pts=pts, kind=VEHICLE, movement=c.movement, arm_in=c.arm_in, connector=ci,
-                         entry=lanes[0], lanes=lanes, offs=offs, s0=offs[2], s1=offs[3],
-                         rightmost=c.in_lane == a.n_in - 1 and c.out_lane == b.n_out - 1))
+        rows.append(
+            dict(
+                pts=pts,
+                kind=VEHICLE,
+                movement=c.movement,
+                arm_in=c.arm_in,
+                connector=ci,
+                entry=lanes[0],
+                lanes=lanes,
+                offs=offs,
+                s0=offs[2],
+                s1=offs[3],
+                rightmost=c.in_lane == a.n_in - 1 and c.out_lane == b.n_out - 1,
+            )
+        )
     for arm, p, q in net.crosswalks:
         for u, w in ((p, q), (q, p)):
             pts = np.stack([u, w])
             total = float(np.linalg.norm(w - u))
-            rows.append(dict(pts=pts, kind=CROSSING, movement=MOVE_NONE, arm_in=arm, connector=-1, entry=-1,
-                             lanes=[], offs=[], s0=1.5, s1=total - 1.5, rightmost=False))
+            rows.append(
+                dict(
+                    pts=pts,
+                    kind=CROSSING,
+                    movement=MOVE_NONE,
+                    arm_in=arm,
+                    connector=-1,
+                    entry=-1,
+                    lanes=[],
+                    offs=[],
+                    s0=1.5,
+                    s1=total - 1.5,
+                    rightmost=False,
+                )
+            )
     for a in net.arms:
         n = min(len(a.ref), 70)
         for off in _edge_offsets(a):
             side = offset(a.ref[:n], off + np.sign(off) * 1.8)
             for pts in (side, side[::-1]):
-                rows.append(dict(pts=pts, kind=SIDEWALK, movement=MOVE_NONE, arm_in=-1, connector=-1, entry=-1,
-                                 lanes=[], offs=[], s0=np.inf, s1=np.inf, rightmost=False))
+                rows.append(
+                    dict(
+                        pts=pts,
+                        kind=SIDEWALK,
+                        movement=MOVE_NONE,
+                        arm_in=-1,
+                        connector=-1,
+                        entry=-1,
+                        lanes=[],
+                        offs=[],
+                        s0=np.inf,
+                        s1=np.inf,
+                        rightmost=False,
+                    )
+                )
     return _pack(rows, len(net.features))
 
 
@@ -82,7 +120,7 @@ def _pack(rows: list[dict], num_features: int) -> Routes:
     d = np.diff(pts, axis=1)
     d = np.concatenate([d, d[:, -1:]], 1)
     for i, p in enumerate(res):  # padded tail keeps the last real direction
-        d[i, len(p) - 1:] = d[i, len(p) - 2]
+        d[i, len(p) - 1 :] = d[i, len(p) - 2]
     heading = np.arctan2(d[..., 1], d[..., 0])
     length = np.array([(len(p) - 1) * STEP for p in res])
     lane_table = np.full((r_count, num_features + 1), np.nan)
@@ -94,10 +132,25 @@ def _pack(rows: list[dict], num_features: int) -> Routes:
         if not r["lanes"]:
             lane_off[i, 0] = 0.0
     get = lambda key: np.array([r[key] for r in rows])  # noqa: E731
-    routes = Routes(pts, heading, _speed_limit(heading, length), length, get("kind"), get("movement"),
-                    get("arm_in"), get("connector"), get("entry"), get("rightmost").astype(bool),
-                    get("s0").astype(float), get("s1").astype(float), lane_table, lane_off, lane_ids,
-                    np.full((r_count, r_count), np.nan), np.full((r_count, r_count), np.nan))
+    routes = Routes(
+        pts,
+        heading,
+        _speed_limit(heading, length),
+        length,
+        get("kind"),
+        get("movement"),
+        get("arm_in"),
+        get("connector"),
+        get("entry"),
+        get("rightmost").astype(bool),
+        get("s0").astype(float),
+        get("s1").astype(float),
+        lane_table,
+        lane_off,
+        lane_ids,
+        np.full((r_count, r_count), np.nan),
+        np.full((r_count, r_count), np.nan),
+    )
     _conflicts(routes)
     return routes
 
@@ -113,15 +166,20 @@ def _speed_limit(heading: np.ndarray, length: np.ndarray, a_lat: float = 2.5, b:
     s = np.arange(heading.shape[1]) * STEP
     q = vc2 + 2 * b * s
     qmin = np.minimum.accumulate(q[:, ::-1], axis=1)[:, ::-1]
-    return np.sqrt(np.clip(qmin - 2 * b * s, 0.0, 40.0 ** 2))
+    return np.sqrt(np.clip(qmin - 2 * b * s, 0.0, 40.0**2))
 
 
 def _conflicts(r: Routes) -> None:
     """Fill conf0 / conf1 from the distances between route elements (vehicle-vehicle 2.6 m,
     vehicle-pedestrian 3.2 m); routes sharing an entry lane (diverging) do not conflict."""
-    idx = [np.flatnonzero(np.isfinite(r.elem_s0[i]) & (np.arange(r.pts.shape[1]) * STEP >= r.elem_s0[i])
-                          & (np.arange(r.pts.shape[1]) * STEP <= r.elem_s1[i]))
-           for i in range(len(r.length))]
+    idx = [
+        np.flatnonzero(
+            np.isfinite(r.elem_s0[i])
+            & (np.arange(r.pts.shape[1]) * STEP >= r.elem_s0[i])
+            & (np.arange(r.pts.shape[1]) * STEP <= r.elem_s1[i])
+        )
+        for i in range(len(r.length))
+    ]
     idx = [i_[::2] for i_ in idx]  # 1 m spacing is enough to locate conflicts
     has = [i for i in range(len(idx)) if len(idx[i])]
     pts = np.concatenate([r.pts[i, idx[i]] for i in has])

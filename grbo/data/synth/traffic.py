@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from grbo.constants import AgentKind, SignalState
-from grbo.data.synth.idm import Drivers, idm_accel, time_to_reach  # noqa: F401
+from grbo.data.synth.idm import Drivers, idm_accel, time_to_reach
 from grbo.data.synth.routes import STEP, VEHICLE, Routes
 
 DT = 0.1
@@ -56,8 +56,16 @@ class Simulator:
     simulation step (GO everywhere for unsignalized junctions); ``stop_rule`` [R] bool marks
     routes that must come to a full stop before entering; ``prio`` [R, R] route r over route q."""
 
-    def __init__(self, routes: Routes, pool: Pool, drivers: Drivers, gate_state: np.ndarray,
-                 stop_rule: np.ndarray, prio: np.ndarray, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        routes: Routes,
+        pool: Pool,
+        drivers: Drivers,
+        gate_state: np.ndarray,
+        stop_rule: np.ndarray,
+        prio: np.ndarray,
+        rng: np.random.Generator,
+    ) -> None:
         self.r, self.p, self.d, self.rng = routes, pool, drivers, rng
         self.gate_state, self.stop_rule, self.prio = gate_state, stop_rule, prio
         n = len(pool.kind)
@@ -77,8 +85,11 @@ class Simulator:
         self.length, self.width = pool.size[:, 0], pool.size[:, 1]
         self.ped = pool.kind == AgentKind.PEDESTRIAN
         self.s0 = np.where(self.moving, routes.elem_s0[self.rr], np.inf)
-        self.entry = np.where(self.moving, np.where(routes.kind[self.rr] == VEHICLE,
-                                                    routes.entry_lane[self.rr], -2 - self.rr), -1)
+        self.entry = np.where(
+            self.moving,
+            np.where(routes.kind[self.rr] == VEHICLE, routes.entry_lane[self.rr], -2 - self.rr),
+            -1,
+        )
         pair = self.moving[:, None] & self.moving[None]
         self.c0 = np.where(pair, routes.conf0[self.rr][:, self.rr], np.nan)
         self.c1 = np.where(pair, routes.conf1[self.rr][:, self.rr], np.nan)
@@ -124,8 +135,13 @@ class Simulator:
         ext_lon = np.abs(np.cos(dh)) * self.length[None] / 2 + np.abs(np.sin(dh)) * self.width[None] / 2
         ext_lat = np.abs(np.sin(dh)) * self.length[None] / 2 + np.abs(np.cos(dh)) * self.width[None] / 2
         gap = lon - self.length[:, None] / 2 - ext_lon
-        ok = (present[:, None] & present[None] & (lon > 0) & (lon < 20)
-              & (np.abs(lat) < self.width[:, None] / 2 + ext_lat + 0.25))
+        ok = (
+            present[:, None]
+            & present[None]
+            & (lon > 0)
+            & (lon < 20)
+            & (np.abs(lat) < self.width[:, None] / 2 + ext_lat + 0.25)
+        )
         same_ped = self.ped[:, None] & self.ped[None]
         ok &= ~(same_ped & (np.cos(dh) < 0.3))  # opposing pedestrian flows pass each other
         np.fill_diagonal(ok, False)
@@ -139,7 +155,7 @@ class Simulator:
         """[N] bool: the signal / stop-sign rule lets the agent enter now."""
         state = self.gate_state[self.rr, t]
         dist = self.s0 - front
-        need = self.v ** 2 / (2 * np.maximum(dist, 0.1))
+        need = self.v**2 / (2 * np.maximum(dist, 0.1))
         green = (state == SignalState.GO) | (state == SignalState.ARROW_GO)
         amber = (state == SignalState.CAUTION) & (need > self.d.amber_decel)
         thr = np.where(self.d.rolling_stop, 1.5, 0.25)
@@ -164,12 +180,17 @@ class Simulator:
         # A strict order per pair: static priority, then arrival time, then index.
         n = len(self.s)
         earlier = (self.arrival[None] < self.arrival[:, None]) | (
-            (self.arrival[None] == self.arrival[:, None]) & (np.arange(n)[None] < np.arange(n)[:, None]))
+            (self.arrival[None] == self.arrival[:, None]) & (np.arange(n)[None] < np.arange(n)[:, None])
+        )
         j_prio = self.prio_ij.T | (self.tie & earlier)
         live = self.conflict & present[None] & ~cleared
         committed = self.go[None] & (self.locked[None] | j_prio)
-        block = live & (in_zone | (committed & (eta_j < eta_i + self.d.gap[:, None]))
-                        | (self.tie & j_prio & wants[None] & ~self.go[None]))
+        gap = self.d.gap * np.exp(self.rng.normal(0.0, 0.15, n))  # noisy gap acceptance per decision
+        block = live & (
+            in_zone
+            | (committed & (eta_j < eta_i + gap[:, None]))
+            | (self.tie & j_prio & wants[None] & ~self.go[None])
+        )
         np.fill_diagonal(block, False)
         go = gate & ~block.any(1)
         new = go & ~self.go
@@ -177,7 +198,7 @@ class Simulator:
         np.fill_diagonal(clash, False)
         go &= ~clash.any(1)
         self.go = np.where(undecided, go, self.go)
-        brake = self.v ** 2 / (2 * 4.0) + 0.5
+        brake = self.v**2 / (2 * 4.0) + 0.5
         self.locked |= undecided & ((self.go & (dist < brake)) | (dist < -0.5))
 
     @np.errstate(invalid="ignore")
@@ -187,8 +208,11 @@ class Simulator:
         front = self.s + self.length / 2
         # The IDM keeps its jam distance s0 to an obstacle; add it back so the stop is ~0.8 m before the line.
         to_line = self.s0 - front
-        stop = np.where(~self.locked & ~self.go & np.isfinite(self.s0) & (to_line > -0.5),
-                        to_line - 0.8 + self.d.s0, np.inf)
+        stop = np.where(
+            ~self.locked & ~self.go & np.isfinite(self.s0) & (to_line > -0.5),
+            to_line - 0.8 + self.d.s0,
+            np.inf,
+        )
         cleared = (self.s - self.length / 2)[None] > self.c1.T + 0.5
         j_in = present[None] & ((self.s + self.length / 2)[None] > self.c0.T)
         zone_gap = np.where(self.conflict & j_in & ~cleared, self.c0 - 0.8 - front[:, None], np.inf)
@@ -214,10 +238,11 @@ class Simulator:
         ids = ids[first_per_lane]
         self.active[ids] = True
 
-    def step(self, t: int) -> None:
+    def step(self, t: int, pose: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Advance all agents by DT. ``pose`` = ``self.poses()`` if the caller has it already."""
         self._spawn(t)
         present = self.active
-        xy, h = self.poses()
+        xy, h = self.poses() if pose is None else pose
         if t % 2 == 0:  # drivers re-decide at 5 Hz
             self._decide(t, present)
         gap, vlead = self._obstacle(present, xy, h)
@@ -240,8 +265,12 @@ class Simulator:
         self.acc = np.where(mv, acc, self.acc)
         sig = np.where(self.ped, 0.02, 0.03)
         sig = sig * np.minimum(self.v / 3.0, 1.0)  # lateral drift needs motion: standing agents stay put
-        self.lat += np.where(mv, (self.p.d_mean - self.lat) * DT / 3.0 * np.minimum(self.v, 1.0)
-                             + self.rng.normal(0, 1, len(acc)) * sig, 0)
+        self.lat += np.where(
+            mv,
+            (self.p.d_mean - self.lat) * DT / 3.0 * np.minimum(self.v, 1.0)
+            + self.rng.normal(0, 1, len(acc)) * sig,
+            0,
+        )
         gone = mv & (self.s >= self.r.length[self.rr] - 0.5)
         self.done |= gone
         self.active &= ~gone
@@ -253,8 +282,13 @@ class Simulator:
 
     def _subset(self, idx: np.ndarray) -> Simulator:
         sub = object.__new__(Simulator)
-        sub.r, sub.rng, sub.gate_state, sub.stop_rule, sub.prio = self.r, self.rng, self.gate_state, \
-            self.stop_rule, self.prio
+        sub.r, sub.rng, sub.gate_state, sub.stop_rule, sub.prio = (
+            self.r,
+            self.rng,
+            self.gate_state,
+            self.stop_rule,
+            self.prio,
+        )
         sub.p = Pool(**{k: getattr(self.p, k)[idx] for k in Pool.__dataclass_fields__})
         sub.d = Drivers(**{k: getattr(self.d, k)[idx] for k in Drivers.__dataclass_fields__})
         for k in self._STATE + self._CONST:
@@ -267,19 +301,20 @@ class Simulator:
         """Simulate ``warmup`` unrecorded steps, then record ``steps`` steps. Every ``window`` steps
         the agents that exist or may spawn soon are gathered into a compact sub-simulation."""
         n = len(self.s)
-        out = Tracks(np.zeros((n, steps, 2)), np.zeros((n, steps)), np.zeros((n, steps)),
-                     np.zeros((n, steps), bool))
+        out = Tracks(
+            np.zeros((n, steps, 2)), np.zeros((n, steps)), np.zeros((n, steps)), np.zeros((n, steps), bool)
+        )
         total = warmup + steps
         for w0 in range(0, total, window):
             live = np.flatnonzero(~self.done & (self.active | (self.p.spawn_step < w0 + window)))
             sub = self._subset(live)
             for t in range(w0, min(w0 + window, total)):
+                xy, h = sub.poses()
                 if t >= warmup:
-                    xy, h = sub.poses()
                     k = t - warmup
                     out.xy[live, k], out.heading[live, k], out.speed[live, k] = xy, h, sub.v
                     out.active[live, k] = sub.active
-                sub.step(t)
+                sub.step(t, (xy, h))
             for k in self._STATE:
                 getattr(self, k)[live] = getattr(sub, k)
         out.speed[~self.moving] = 0.0
