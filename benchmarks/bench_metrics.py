@@ -43,7 +43,11 @@ def timed(fn, repeats: int) -> dict:
         fn()
         wall.append(time.perf_counter() - w)
         cpu.append(time.process_time() - c)
-    return {"wall_median_s": statistics.median(wall), "wall_min_s": min(wall), "cpu_median_s": statistics.median(cpu)}
+    return {
+        "wall_median_s": statistics.median(wall),
+        "wall_min_s": min(wall),
+        "cpu_median_s": statistics.median(cpu),
+    }
 
 
 def bench_test_scene(repeats: int) -> dict:
@@ -56,14 +60,22 @@ def bench_test_scene(repeats: int) -> dict:
         with np.load(VECTORS / f"{SCENE_ID}__{case}.npz") as f:
             ro = {k: f[k] for k in f.files}
         wosac_metrics(scn, ro, "2025")  # warm-up
-        out["cases"][case] = timed(lambda: wosac_metrics(scn, ro, "2025"), repeats)
+        out["cases"][case] = timed(lambda: wosac_metrics(scn, ro, "2025"), repeats)  # noqa: B023 (called at once)
     ours = statistics.median(c["wall_median_s"] for c in out["cases"].values())
     off = [r["total_s"] for r in official["runs"]]
     out["grbo_wall_median_s"] = ours
-    out["official_total_s"] = {"median": statistics.median(off), "min": min(off), "runs": off,
-                               "earlier_runs_readme": [57.2, 57.5, 60.0, 60.8, 61.6, 67.0]}
+    out["official_total_s"] = {
+        "median": statistics.median(off),
+        "min": min(off),
+        "runs": off,
+        "earlier_runs_readme": [57.2, 57.5, 60.0, 60.8, 61.6, 67.0],
+    }
     out["speedup_vs_official_median"] = statistics.median(off) / ours
     out["speedup_vs_official_fastest"] = 57.2 / ours
+    ours_cpu = statistics.median(c["cpu_median_s"] for c in out["cases"].values())
+    off_cpu = statistics.median(r["process_cpu_s"] for r in official["runs"])
+    out["grbo_cpu_median_s"], out["official_process_cpu_median_s"] = ours_cpu, off_cpu
+    out["cpu_time_speedup"] = off_cpu / ours_cpu
     return out
 
 
@@ -84,7 +96,9 @@ def _scene_with_agents(scn, n: int, n_eval: int = 8, seed: int = 0):
     take["xyz"][0, :, :, 1] += torch.where(take["valid"][0], shift[:, None], 0.0)
     take["object_id"][0] = torch.arange(n) + 10_000
     take["object_id"][0, : len(ev)] = a.object_id[0, ev]
+    take["to_predict"][0] = False
     take["to_predict"][0, :n_eval] = True
+    take["is_sdc"][0, len(base) :] = False  # copies are never the SDC
     agents = dataclasses.replace(a, **take)
     return dataclasses.replace(scn, agents=agents)
 
@@ -99,8 +113,13 @@ def _cv_rollouts(scn, r: int = 32, seed: int = 0) -> dict:
     xy = p0[None, :, None, :2] + f[..., None] * v0[None, :, None, :] * k[None, None, :, None]
     z = p0[None, :, None, 2].expand(r, -1, 80)
     h = a.heading[0, sim, 10][None, :, None].expand(r, -1, 80)
-    return {"x": xy[..., 0].numpy(), "y": xy[..., 1].numpy(), "z": z.numpy(), "heading": h.numpy(),
-            "object_ids": a.object_id[0, sim].numpy()}
+    return {
+        "x": xy[..., 0].numpy(),
+        "y": xy[..., 1].numpy(),
+        "z": z.numpy(),
+        "heading": h.numpy(),
+        "object_ids": a.object_id[0, sim].numpy(),
+    }
 
 
 def bench_agents(repeats: int) -> dict:
@@ -113,7 +132,7 @@ def bench_agents(repeats: int) -> dict:
         ro = _cv_rollouts(scn)
         ctx = prepare_context(scn)
         wosac_metrics(scn, ro, "2025", ctx=ctx)
-        res = timed(lambda: wosac_metrics(scn, ro, "2025"), repeats)
+        res = timed(lambda: wosac_metrics(scn, ro, "2025"), repeats)  # noqa: B023 (called at once)
         res["evaluated"] = int(ctx.eval_pos.numel())
         out[str(n)] = res
     return out
@@ -123,40 +142,66 @@ def bench_collision(repeats: int) -> dict:
     g = torch.Generator().manual_seed(0)
     out = {}
     for n in (16, 64, 128, 256, 512, 1024):
-        area = 12.0 * n ** 0.5  # constant density, about 1 box per 144 m^2
+        area = 12.0 * n**0.5  # constant density, about 1 box per 144 m^2
         xy = torch.rand(n, 2, generator=g) * area
         heading = torch.rand(n, generator=g) * 6.283
         size = torch.rand(n, 2, generator=g) * torch.tensor([3.0, 1.0]) + torch.tensor([2.0, 1.0])
         valid = torch.ones(n, dtype=torch.bool)
-        broad = timed(lambda: pairwise_overlap(xy, heading, size, valid), repeats)
-        exact = timed(lambda: boxes_overlap(xy[:, None], heading[:, None], size[:, None], xy[None], heading[None],
-                                            size[None]), repeats)
-        out[str(n)] = {"broad_phase_ms": broad["wall_median_s"] * 1e3, "all_pairs_exact_ms": exact["wall_median_s"] * 1e3}
+        broad = timed(lambda: pairwise_overlap(xy, heading, size, valid), repeats)  # noqa: B023 (called at once)
+        pairs = (xy[:, None], heading[:, None], size[:, None], xy[None], heading[None], size[None])
+        exact = timed(lambda: boxes_overlap(*pairs), repeats)  # noqa: B023 (called at once)
+        out[str(n)] = {
+            "broad_phase_ms": broad["wall_median_s"] * 1e3,
+            "all_pairs_exact_ms": exact["wall_median_s"] * 1e3,
+        }
     return out
 
 
 def write_md(res: dict) -> str:
     ts = res["test_scene"]
-    lines = ["# bench_metrics", "", f"CPU, torch threads = {res['torch_threads']}, {res['cpu_count']} cores "
-             f"(shared machine; loadavg at start {res['loadavg']})", "",
-             "## WOSAC metrics, test scene 637f20cafde22ff8 (50 sim agents, 4 evaluated, 32 rollouts, 2025 config)", "",
-             "| case | grbo wall median s | grbo CPU s |", "|---|---|---|"]
+    lines = [
+        "# bench_metrics",
+        "",
+        f"CPU, torch threads = {res['torch_threads']}, {res['cpu_count']} cores "
+        f"(shared machine; loadavg at start {res['loadavg']})",
+        "",
+        "## WOSAC metrics, test scene 637f20cafde22ff8 (50 sim agents, 4 evaluated, 32 rollouts, 2025)",
+        "",
+        "| case | grbo wall median s | grbo CPU s |",
+        "|---|---|---|",
+    ]
     for case, c in ts["cases"].items():
         lines.append(f"| {case} | {c['wall_median_s']:.3f} | {c['cpu_median_s']:.3f} |")
     o = ts["official_total_s"]
-    lines += ["", f"Official (same machine kind, `timing_official.json`): median {o['median']:.1f} s "
-              f"(min {o['min']:.1f} s; earlier dedicated runs 57-67 s).",
-              f"Speed-up: {ts['speedup_vs_official_median']:.0f}x vs the official median, "
-              f"{ts['speedup_vs_official_fastest']:.0f}x vs its fastest run.", "",
-              "## Metrics time per scene vs sim agents (8 evaluated, 32 rollouts)", "",
-              "| sim agents | wall median s | CPU s |", "|---|---|---|"]
+    lines += [
+        "",
+        f"Official (same machine kind, `timing_official.json`): median {o['median']:.1f} s "
+        f"(min {o['min']:.1f} s; earlier dedicated runs 57-67 s).",
+        f"Speed-up: {ts['speedup_vs_official_median']:.0f}x vs the official median, "
+        f"{ts['speedup_vs_official_fastest']:.0f}x vs its fastest run (wall; grbo ran on a loaded machine).",
+        f"CPU time: grbo {ts['grbo_cpu_median_s']:.3f} s vs the official process CPU "
+        f"{ts['official_process_cpu_median_s']:.0f} s: {ts['cpu_time_speedup']:.0f}x.",
+        "",
+        "## Metrics time per scene vs sim agents (8 evaluated, 32 rollouts)",
+        "",
+        "| sim agents | wall median s | CPU s |",
+        "|---|---|---|",
+    ]
     for n, c in res["agents"].items():
         lines.append(f"| {n} | {c['wall_median_s']:.3f} | {c['cpu_median_s']:.3f} |")
-    lines += ["", "## Collision check per step (pairwise_overlap)", "", "| boxes | broad phase ms | all-pairs exact ms |",
-              "|---|---|---|"]
+    lines += [
+        "",
+        "## Collision check per step (pairwise_overlap)",
+        "",
+        "| boxes | broad phase ms | all-pairs exact ms |",
+        "|---|---|---|",
+    ]
     for n, c in res["collision"].items():
         lines.append(f"| {n} | {c['broad_phase_ms']:.2f} | {c['all_pairs_exact_ms']:.2f} |")
-    lines += ["", "GPU: no device was lent to this task; the code is device-agnostic but was not timed on CUDA."]
+    lines += [
+        "",
+        "GPU: no device was lent to this task; the code is device-agnostic but was not timed on CUDA.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -164,15 +209,19 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="benchmarks/results")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0: torch default)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if not (VECTORS / "index.json").exists():
         print(f"bench_metrics: WOSAC test vectors not found at {VECTORS}", file=sys.stderr)
         return 2
-    res = {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
-           "loadavg": [round(x, 2) for x in os.getloadavg()], "torch": torch.__version__}
+    res = {
+        "torch_threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "loadavg": [round(x, 2) for x in os.getloadavg()],
+        "torch": torch.__version__,
+    }
     res["test_scene"] = bench_test_scene(args.repeats)
     res["agents"] = bench_agents(max(1, args.repeats // 2))
     res["collision"] = bench_collision(args.repeats)

@@ -60,11 +60,13 @@ def scenes() -> list[tuple[str, object]]:
 def bench_point(policy: SmartPolicy, scn, n: int, replans: int, device: str) -> dict:
     bon = BestOfNConfig(n_warm=max(n // 2, 0), n_topk=n - n // 2, k=8)
     src = TimedSource(policy, k=8)
-    planner = ClosedLoopPlanner(src, SimStepCost(), PlannerConfig(strategy="hybrid", bon=bon, num_replans=replans))
+    pcfg = PlannerConfig(strategy="hybrid", bon=bon, num_replans=replans)
+    planner = ClosedLoopPlanner(src, SimStepCost(), pcfg)
     res = planner.run(scn.to(device), seed=0)
     steps = res.replan_s.tolist()
     steady = steps[1:] or steps
-    return {"candidates": n, "first_step_s": round(steps[0], 4), "step_s_median": round(statistics.median(steady), 4),
+    return {"candidates": n, "first_step_s": round(steps[0], 4),
+            "step_s_median": round(statistics.median(steady), 4),
             "rollout_share": round(src.spent / sum(steps), 3), "agents": int(scn.agents.sim_mask.sum())}
 
 
@@ -81,7 +83,8 @@ def main() -> None:
     from grbo.tokens.vocab import MotionVocab
 
     vocab = MotionVocab.load(Path(__file__).resolve().parents[1] / "grbo" / "tokens" / "default_vocab.npz")
-    policy = SmartPolicy(ModelConfig.preset("nano", vocab_size=vocab.size, use_goal=True), vocab.to(args.device))
+    mcfg = ModelConfig.preset("nano", vocab_size=vocab.size, use_goal=True)
+    policy = SmartPolicy(mcfg, vocab.to(args.device))
     policy = policy.to(args.device).eval()
     counts = [int(x) for x in args.candidates.split(",")]
     results = []
@@ -95,7 +98,8 @@ def main() -> None:
                "vocab_size": vocab.size, "results": results}
     out = Path(args.out)
     atomic_write_json(out / "bench_plan.json", payload)
-    lines = [f"# Closed-loop planning cost ({args.device}, {args.threads} thread(s), nano, K={vocab.size})", "",
+    title = f"# Closed-loop planning cost ({device}, {args.threads} thread(s), nano, K={vocab.size})"
+    lines = [title, "",
              "| scene | agents | candidates | first step (s) | step, median (s) | rollout share |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['scene']} | {r['agents']} | {r['candidates']} | {r['first_step_s']:.3f} | "

@@ -9,7 +9,6 @@ yaw, which is exactly the kind of plan-to-plan jitter Warm-K is meant to remove.
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 from grbo.geometry import rotate, wrap_angle
@@ -24,7 +23,9 @@ class ConstantVelocityPolicy:
         return build_inputs(scn, self.vocab)
 
     def begin(self, inp, group_size: int = 1, map_enc=None):
-        rep = (lambda t: t.repeat_interleave(group_size, 0))
+        def rep(t):
+            return t.repeat_interleave(group_size, 0)
+
         cache = {"ttype": rep(inp.ttype), "prev": rep(inp.pose[:, :, 0]), "cur": rep(inp.pose[:, :, 1])}
         return self._logits(cache), cache
 

@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-
 from wosac_vectors import CASES, CONFIGS, load_case, require_vectors, scenario_from_export
 
 from grbo.metrics import realism
@@ -16,8 +15,14 @@ from grbo.metrics.features import prepare_context
 LIKELIHOOD_FIELDS = [f"{n}_likelihood" for n in realism.FEATURE_NAMES]
 BUCKET_FIELDS = ["realism_meta_metric", "kinematic_metrics", "interactive_metrics", "map_based_metrics"]
 RATE_FIELDS = ["simulated_collision_rate", "simulated_offroad_rate", "simulated_traffic_light_violation_rate"]
-FEATURE_TOL = {"linear_speed": 1e-3, "angular_speed": 1e-3, "linear_acceleration": 1e-2,
-               "angular_acceleration": 1e-2, "distance_to_nearest_object": 2e-3, "distance_to_road_edge": 2e-3}
+FEATURE_TOL = {
+    "linear_speed": 1e-3,
+    "angular_speed": 1e-3,
+    "linear_acceleration": 1e-2,
+    "angular_acceleration": 1e-2,
+    "distance_to_nearest_object": 2e-3,
+    "distance_to_road_edge": 2e-3,
+}
 BOOL_FEATURES = ["collision_per_step", "offroad_per_step", "traffic_light_violation_per_step"]
 
 
@@ -34,8 +39,10 @@ def computed(scene):
     out = {}
     for case in CASES:
         ro, meta, feats = load_case(case)
-        res = {cfg: realism.wosac_metrics(scn, ro, short, ctx=ctx, return_features=True)
-               for cfg, short in CONFIGS.items()}
+        res = {
+            cfg: realism.wosac_metrics(scn, ro, short, ctx=ctx, return_features=True)
+            for cfg, short in CONFIGS.items()
+        }
         out[case] = (res, meta, feats)
     return out
 
@@ -86,8 +93,13 @@ def test_features_match_official(computed, case):
         mask = feats["mask_valid"][None]
         assert np.array_equal(arr["valid"], feats[f"{src}_valid"])
         assert np.array_equal(arr["object_type"], feats[f"{src}_object_type"])
-        _compare_float(f"{src} ade", arr["average_displacement_error"], feats[f"{src}_average_displacement_error"],
-                       True, 1e-4)
+        _compare_float(
+            f"{src} ade",
+            arr["average_displacement_error"],
+            feats[f"{src}_average_displacement_error"],
+            True,
+            1e-4,
+        )
         for name, tol in FEATURE_TOL.items():
             _compare_float(f"{src} {name}", arr[name], feats[f"{src}_{name}"], mask, tol)
         for name in BOOL_FEATURES:
@@ -105,9 +117,15 @@ def test_log_likelihoods_match_official(computed, case, config):
     ll = realism.log_likelihoods(realism.get_config(CONFIGS[config]), log, sim)
     prefix = "loglik_" if config.startswith("challenge") else "loglik_unit_test_config_"
     speed_mask, accel_mask = feats["mask_speed"], feats["mask_acceleration"]
-    masks = {"linear_speed": speed_mask, "angular_speed": speed_mask, "linear_acceleration": accel_mask,
-             "angular_acceleration": accel_mask, "distance_to_nearest_object": feats["mask_valid"],
-             "distance_to_road_edge": feats["mask_valid"], "time_to_collision": feats["mask_vehicle_valid"]}
+    masks = {
+        "linear_speed": speed_mask,
+        "angular_speed": speed_mask,
+        "linear_acceleration": accel_mask,
+        "angular_acceleration": accel_mask,
+        "distance_to_nearest_object": feats["mask_valid"],
+        "distance_to_road_edge": feats["mask_valid"],
+        "time_to_collision": feats["mask_vehicle_valid"],
+    }
     for name in realism.FEATURE_NAMES:
         ours, ref = ll[name].numpy(), feats[prefix + name]
         mask = masks.get(name, np.ones(ref.shape, bool))

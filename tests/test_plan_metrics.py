@@ -7,10 +7,16 @@ import math
 import pytest
 import torch
 
-from grbo.metrics.closed_loop import (SceneMetrics, aggregate, mean_abs_accel, plan_consistency, progress_ratio,
-                                      route_arclength)
-from grbo.sampling.best_of_n import BestOfNConfig, adaptive_t_warm, ego_score, global_score
 from grbo.errors import ConfigError
+from grbo.metrics.closed_loop import (
+    SceneMetrics,
+    aggregate,
+    mean_abs_accel,
+    plan_consistency,
+    progress_ratio,
+    route_arclength,
+)
+from grbo.sampling.best_of_n import BestOfNConfig, adaptive_t_warm, ego_score, global_score
 
 
 def test_progress_along_an_l_shaped_route():
@@ -54,7 +60,8 @@ def test_ego_score_hand_made_case():
     assert torch.allclose(s, torch.tensor([-3.5, -3.0]))
     s = ego_score(collision, accel, w_collision=2.0, w_accel=1.0)
     assert torch.allclose(s, torch.tensor([-1.5, -3.0]))
-    s = ego_score(collision, accel, torch.tensor([[True, True, False, False]] * 2), w_collision=10.0, w_accel=1.0)
+    first_two = torch.tensor([[True, True, False, False]] * 2)
+    s = ego_score(collision, accel, first_two, w_collision=10.0, w_accel=1.0)
     assert torch.allclose(s, torch.tensor([-6.0, -3.0]))  # first two steps: (1 + 10 + 1) / 2
 
 

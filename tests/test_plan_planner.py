@@ -6,8 +6,8 @@ import dataclasses
 
 import pytest
 import torch
-
 from _plan_helpers import ConstantVelocityPolicy
+
 from grbo.model.config import ModelConfig
 from grbo.model.policy import SmartPolicy
 from grbo.plan.cost import SimStepCost, episode_metrics

@@ -6,8 +6,8 @@ import csv
 import json
 
 import pytest
-
 from _plan_helpers import ConstantVelocityPolicy
+
 from grbo.cli.main import main
 from grbo.errors import ConfigError
 from grbo.plan.fixtures import four_way_scene, grid_vocab
@@ -51,7 +51,8 @@ def test_table_reports_change_against_top_k():
 
 
 def test_strategy_names():
-    assert parse_strategy("hybrid+global+adaptive") == ("hybrid", {"score": "global", "adaptive_t_warm": True})
+    expected = ("hybrid", {"score": "global", "adaptive_t_warm": True})
+    assert parse_strategy("hybrid+global+adaptive") == expected
     with pytest.raises(ConfigError, match="greedy"):
         parse_strategy("greedy")
     with pytest.raises(ConfigError, match="social"):

@@ -79,6 +79,7 @@ def test_bad_options():
 def test_engine_rollouts_k1_greedy_and_t_warm_0_top_k():
     """The same properties through the rollout engine (16 token steps, 3 agents, 4 rollouts)."""
     from _plan_helpers import ConstantVelocityPolicy
+
     from grbo.plan.fixtures import four_way_scene, grid_vocab
     from grbo.sim.rollout import RolloutEngine
 
@@ -93,7 +94,8 @@ def test_engine_rollouts_k1_greedy_and_t_warm_0_top_k():
 
     greedy = run("argmax", 0)
     assert torch.equal(run("warm_k", 1, k=1, t_warm=2, target=target, target_valid=valid), greedy)
-    assert torch.equal(run("warm_k", 7, k=8, t_warm=0, target=target, target_valid=valid), run("top_k", 7, k=8))
+    no_warm = run("warm_k", 7, k=8, t_warm=0, target=target, target_valid=valid)
+    assert torch.equal(no_warm, run("top_k", 7, k=8))
     # with the warm steps on, the first two steps follow the earlier rollouts' poses more closely
     warm = eng.rollout(pol, scn, "warm_k", 4, gen=torch.Generator().manual_seed(7), k=8, t_warm=2,
                        target=target, target_valid=valid)

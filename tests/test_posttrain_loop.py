@@ -9,12 +9,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from _posttrain_helpers import small_config, synthetic_scenes, tiny_policy
 
 from grbo.errors import ConfigError
 from grbo.train.posttrain import NonFiniteError, posttrain
 from grbo.train.posttrain_log import TIMING_PREFIXES, choose_subset
-
-from _posttrain_helpers import small_config, synthetic_scenes, tiny_policy
 
 
 @pytest.fixture(scope="module")

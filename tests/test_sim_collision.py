@@ -7,8 +7,13 @@ import math
 import pytest
 import torch
 
-from grbo.sim.collision import (any_overlap, box_signed_distance, boxes_overlap, pairwise_overlap,
-                                rounded_box_distance)
+from grbo.sim.collision import (
+    any_overlap,
+    box_signed_distance,
+    boxes_overlap,
+    pairwise_overlap,
+    rounded_box_distance,
+)
 
 
 def t(*v):
@@ -24,13 +29,16 @@ def test_touching_boxes_have_zero_distance_and_do_not_overlap():
 
 def test_separated_and_overlapping_axis_aligned():
     # gap of 1 m along x; then 0.5 m penetration along y
-    assert box_signed_distance(t(0.0, 0.0), t(0.0), t(4.0, 2.0), t(5.0, 0.0), t(0.0), t(4.0, 2.0)).item() == \
-        pytest.approx(1.0)
-    assert box_signed_distance(t(0.0, 0.0), t(0.0), t(4.0, 2.0), t(0.0, 1.5), t(0.0), t(4.0, 2.0)).item() == \
-        pytest.approx(-0.5)
+    assert box_signed_distance(
+        t(0.0, 0.0), t(0.0), t(4.0, 2.0), t(5.0, 0.0), t(0.0), t(4.0, 2.0)
+    ).item() == pytest.approx(1.0)
+    assert box_signed_distance(
+        t(0.0, 0.0), t(0.0), t(4.0, 2.0), t(0.0, 1.5), t(0.0), t(4.0, 2.0)
+    ).item() == pytest.approx(-0.5)
     # corner-to-corner: b offset by (5, 3) -> closest corners (2, 1) and (3, 2): sqrt(2)
-    assert box_signed_distance(t(0.0, 0.0), t(0.0), t(4.0, 2.0), t(5.0, 3.0), t(0.0), t(4.0, 2.0)).item() == \
-        pytest.approx(math.sqrt(2.0))
+    assert box_signed_distance(
+        t(0.0, 0.0), t(0.0), t(4.0, 2.0), t(5.0, 3.0), t(0.0), t(4.0, 2.0)
+    ).item() == pytest.approx(math.sqrt(2.0))
 
 
 def test_rotated_45_degrees():
@@ -60,15 +68,30 @@ def test_rounded_distance_subtracts_the_shrink():
 
 def test_pairwise_overlap_broad_phase_matches_exact_all_pairs():
     g = torch.Generator().manual_seed(0)
-    n = 60
+    n = 60  # above the all-pairs threshold, so the broad phase runs
     xy = torch.rand(2, 3, n, 2, generator=g) * 40
     heading = torch.rand(2, 3, n, generator=g) * 6.28
     size = torch.rand(n, 2, generator=g) * 4 + 0.5
     valid = torch.rand(2, 3, n, generator=g) > 0.1
     got = pairwise_overlap(xy, heading, size, valid)
-    exact = boxes_overlap(xy[..., :, None, :], heading[..., :, None], size[:, None, :],
-                          xy[..., None, :, :], heading[..., None, :], size[None, :, :])
+    exact = boxes_overlap(
+        xy[..., :, None, :],
+        heading[..., :, None],
+        size[:, None, :],
+        xy[..., None, :, :],
+        heading[..., None, :],
+        size[None, :, :],
+    )
     eye = torch.eye(n, dtype=torch.bool)
     exact = exact & ~eye & valid[..., :, None] & valid[..., None, :]
     assert torch.equal(got, exact) and got.any()
     assert torch.equal(any_overlap(xy, heading, size, valid), exact.any(-1))
+
+
+def test_small_scenes_take_the_all_pairs_path_with_the_same_answer():
+    xy = torch.tensor([[0.0, 0.0], [3.9, 0.0], [4.0, 10.0], [20.0, 0.0]])
+    heading = torch.tensor([0.0, 0.0, 0.0, math.pi / 4])
+    size = torch.tensor([[4.0, 2.0]]).expand(4, 2)
+    valid = torch.tensor([True, True, True, False])
+    got = pairwise_overlap(xy, heading, size, valid)
+    assert got.nonzero().tolist() == [[0, 1], [1, 0]]

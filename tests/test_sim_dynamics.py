@@ -7,27 +7,44 @@ import math
 import pytest
 import torch
 
-from grbo.sim.dynamics import (AgentState, bicycle_rollout, bicycle_step, delta_step, inverse_bicycle,
-                               inverse_delta)
+from grbo.sim.dynamics import (
+    AgentState,
+    bicycle_rollout,
+    bicycle_step,
+    delta_step,
+    inverse_bicycle,
+    inverse_delta,
+)
 from grbo.sim.progress import project_on_route, route_progress
 
 
 def test_bicycle_constant_curvature_follows_a_circle():
     # 10 m/s on a 20 m radius circle (curvature 0.05): after T steps the heading is v T dt / R and
     # the position is on the circle centred at (0, 20)
-    state = AgentState(torch.zeros(1, 2, dtype=torch.float64), torch.zeros(1, dtype=torch.float64),
-                       torch.full((1,), 10.0, dtype=torch.float64))
-    out = bicycle_rollout(state, torch.zeros(1, 40, dtype=torch.float64), torch.full((1, 40), 0.05, dtype=torch.float64))
+    state = AgentState(
+        torch.zeros(1, 2, dtype=torch.float64),
+        torch.zeros(1, dtype=torch.float64),
+        torch.full((1,), 10.0, dtype=torch.float64),
+    )
+    out = bicycle_rollout(
+        state, torch.zeros(1, 40, dtype=torch.float64), torch.full((1, 40), 0.05, dtype=torch.float64)
+    )
     radius = torch.linalg.vector_norm(out.xy - torch.tensor([0.0, 20.0], dtype=torch.float64), dim=-1)
-    assert radius.max().item() == pytest.approx(20.0, abs=1e-9) and radius.min().item() == pytest.approx(20.0, abs=1e-9)
+    assert radius.max().item() == pytest.approx(20.0, abs=1e-9) and radius.min().item() == pytest.approx(
+        20.0, abs=1e-9
+    )
     theta = 10.0 * 40 * 0.1 / 20.0  # 2 rad
     assert out.xy[0, -1].tolist() == pytest.approx([20 * math.sin(theta), 20 * (1 - math.cos(theta))])
     assert out.heading[0, -1].item() == pytest.approx(theta)
 
 
 def test_bicycle_straight_line_with_acceleration():
-    s = bicycle_step(AgentState(torch.tensor([1.0, 2.0]), torch.tensor(math.pi / 2), torch.tensor(4.0)),
-                     torch.tensor(2.0), torch.tensor(0.0), dt=0.5)
+    s = bicycle_step(
+        AgentState(torch.tensor([1.0, 2.0]), torch.tensor(math.pi / 2), torch.tensor(4.0)),
+        torch.tensor(2.0),
+        torch.tensor(0.0),
+        dt=0.5,
+    )
     assert s.xy.tolist() == pytest.approx([1.0, 2.0 + 4 * 0.5 + 0.5 * 2 * 0.25])
     assert s.speed.item() == pytest.approx(5.0)
 
@@ -36,8 +53,11 @@ def test_inverse_then_forward_reproduces_the_trajectory():
     g = torch.Generator().manual_seed(0)
     acc = torch.randn(3, 30, generator=g, dtype=torch.float64)
     curv = torch.randn(3, 30, generator=g, dtype=torch.float64) * 0.02
-    start = AgentState(torch.randn(3, 2, generator=g, dtype=torch.float64), torch.zeros(3, dtype=torch.float64),
-                       torch.full((3,), 8.0, dtype=torch.float64))
+    start = AgentState(
+        torch.randn(3, 2, generator=g, dtype=torch.float64),
+        torch.zeros(3, dtype=torch.float64),
+        torch.full((3,), 8.0, dtype=torch.float64),
+    )
     fwd = bicycle_rollout(start, acc, curv)
     xy = torch.cat([start.xy[:, None], fwd.xy], 1)
     heading = torch.cat([start.heading[:, None], fwd.heading], 1)

@@ -27,7 +27,9 @@ def test_heading_wraps_across_pi():
     h = torch.tensor([3.0, 3.1, -3.1, -3.0])  # turning left at about 1 rad/s
     _, _, ang, _ = kinematic_features(torch.zeros(4), torch.zeros(4), torch.zeros(4), h)
     expected = (2 * math.pi - 6.1) / 2 / 0.1  # h[i+1] - h[i-1] = -6.1 rad, i.e. +0.183 rad
-    assert ang[1].item() == pytest.approx(expected, rel=1e-4) and ang[2].item() == pytest.approx(expected, rel=1e-4)
+    assert ang[1].item() == pytest.approx(expected, rel=1e-4) and ang[2].item() == pytest.approx(
+        expected, rel=1e-4
+    )
 
 
 def test_validity_masks():

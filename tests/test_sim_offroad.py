@@ -5,13 +5,18 @@ from __future__ import annotations
 import pytest
 import torch
 
-from grbo.sim.offroad import (box_distance_to_road_edge, road_edges_from_polylines,
-                              signed_distance_to_road_edges)
+from grbo.sim.offroad import (
+    box_distance_to_road_edge,
+    road_edges_from_polylines,
+    signed_distance_to_road_edges,
+)
 
 
 def edges_square():
     # counter-clockwise square road of side 20: the road is inside (left of each edge)
-    pts = torch.tensor([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0], [20.0, 20.0, 0.0], [0.0, 20.0, 0.0], [0.0, 0.0, 0.0]])
+    pts = torch.tensor(
+        [[0.0, 0.0, 0.0], [20.0, 0.0, 0.0], [20.0, 20.0, 0.0], [0.0, 20.0, 0.0], [0.0, 0.0, 0.0]]
+    )
     return road_edges_from_polylines([pts])
 
 
@@ -19,7 +24,7 @@ def test_points_inside_and_outside_a_closed_road():
     e = edges_square()
     q = torch.tensor([[10.0, 5.0, 0.0], [10.0, -3.0, 0.0], [25.0, 10.0, 0.0], [-1.0, -1.0, 0.0]])
     d = signed_distance_to_road_edges(q, e)
-    assert d.tolist() == pytest.approx([-5.0, 3.0, 5.0, 2 ** 0.5])
+    assert d.tolist() == pytest.approx([-5.0, 3.0, 5.0, 2**0.5])
 
 
 def test_box_exactly_on_the_road_edge():
@@ -38,8 +43,9 @@ def test_box_exactly_on_the_road_edge():
 
 def test_invalid_boxes_get_the_official_fill_value():
     e = edges_square()
-    d = box_distance_to_road_edge(torch.zeros(2, 3), torch.zeros(2), torch.tensor([4.0, 2.0, 1.5]), e,
-                                  valid=torch.tensor([True, False]))
+    d = box_distance_to_road_edge(
+        torch.zeros(2, 3), torch.zeros(2), torch.tensor([4.0, 2.0, 1.5]), e, valid=torch.tensor([True, False])
+    )
     assert d[1].item() == -1e10
 
 
@@ -58,8 +64,14 @@ def test_broad_phase_equals_brute_force_on_a_long_wiggly_edge():
     x = torch.linspace(0, 500, 1200)
     pts = torch.stack([x, 5 * torch.sin(x / 7), torch.zeros_like(x)], -1)
     e = road_edges_from_polylines([pts, pts[:300] + torch.tensor([0.0, 30.0, 0.0])])
-    q = torch.cat([torch.rand(3000, 1, generator=g) * 520 - 10, torch.rand(3000, 1, generator=g) * 80 - 30,
-                   torch.zeros(3000, 1)], -1)
+    q = torch.cat(
+        [
+            torch.rand(3000, 1, generator=g) * 520 - 10,
+            torch.rand(3000, 1, generator=g) * 80 - 30,
+            torch.zeros(3000, 1),
+        ],
+        -1,
+    )
     d = signed_distance_to_road_edges(q, e)
     # brute force: planar distance to every segment
     s, v = e.start[None, :, :2], (e.end - e.start)[None, :, :2]

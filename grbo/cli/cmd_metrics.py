@@ -21,12 +21,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("metrics", help="realism metrics of rollouts (WOSAC)")
     sub = p.add_subparsers(dest="metrics_command", metavar="METRIC")
     w = sub.add_parser("wosac", help="WOSAC scene metrics (official field names)")
-    w.add_argument("--scenario", required=True, help="Scenario TFRecord (or a file/glob read_scenarios accepts)")
-    w.add_argument("--rollouts", required=True, help="npz with x, y, z, heading [R, N, 80] and object_ids [N]")
-    w.add_argument("--config", default="2025", choices=["2025", "2024", "waymo_unit_test"],
-                   help="metrics config (default 2025)")
-    w.add_argument("--scenario-id", default=None,
-                   help="scene to score when the file holds several (default: the npz's scenario_id, else the first)")
+    w.add_argument(
+        "--scenario", required=True, help="Scenario TFRecord (or a file/glob read_scenarios accepts)"
+    )
+    w.add_argument(
+        "--rollouts", required=True, help="npz with x, y, z, heading [R, N, 80] and object_ids [N]"
+    )
+    w.add_argument(
+        "--config",
+        default="2025",
+        choices=["2025", "2024", "waymo_unit_test"],
+        help="metrics config (default 2025)",
+    )
+    w.add_argument(
+        "--scenario-id",
+        default=None,
+        help="scene to score when the file holds several (default: the npz's scenario_id, else the first)",
+    )
     w.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default cpu)")
     w.add_argument("--json", action="store_true", help="print the metrics as JSON")
     w.set_defaults(func=run_wosac)
@@ -51,7 +62,9 @@ def _find_scene(path: str, scenario_id: str | None):  # noqa: ANN202
         if scenario_id is None or scn.scenario_id[0] == scenario_id:
             return scn
         first = first or scn.scenario_id[0]
-    raise DataError(f"{path}: no scenario with id {scenario_id!r}" + (f" (first is {first!r})" if first else ""))
+    raise DataError(
+        f"{path}: no scenario with id {scenario_id!r}" + (f" (first is {first!r})" if first else "")
+    )
 
 
 def run_wosac(args: argparse.Namespace) -> int:
@@ -64,8 +77,17 @@ def run_wosac(args: argparse.Namespace) -> int:
     out = wosac_metrics(scn, ro, args.config, device=args.device)
     elapsed = time.perf_counter() - t0
     if args.json:
-        print(json.dumps({"scenario_id": scn.scenario_id[0], "config": args.config, **out,
-                          "wall_time_s": round(elapsed, 4)}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "scenario_id": scn.scenario_id[0],
+                    "config": args.config,
+                    **out,
+                    "wall_time_s": round(elapsed, 4),
+                },
+                indent=2,
+            )
+        )
         return 0
     print(f"scenario {scn.scenario_id[0]}  config {args.config}  ({elapsed:.2f} s)")
     for group in ("bucketed_metrics", "sim_agent_metrics"):
@@ -74,5 +96,3 @@ def run_wosac(args: argparse.Namespace) -> int:
             if k != "scenario_id":
                 print(f"  {k:40s} {v:.6f}")
     return 0
-
-

@@ -15,7 +15,8 @@ driven by the policy (--others policy) or replay the log (--others log).
 
 examples:
   grbo plan --checkpoint runs/goal/policy.pt --data scenes/ --strategy topk,hybrid --out out/plan
-  grbo plan --checkpoint runs/goal/policy.pt --synthetic 4 --strategy topk,hybrid,hybrid+adaptive --out out/plan
+  grbo plan --checkpoint runs/goal/policy.pt --synthetic 4 --strategy topk,hybrid,hybrid+adaptive \\
+      --out out/plan
   grbo plan --checkpoint CKPT --data scenes/ --scenes out/plan/scenes.json --seeds 0,1,2 --out out/plan2
 
 Strategies (comma-separated): topk, warmk, hybrid; options '+global' (multi-agent score) and
@@ -41,7 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--synthetic-seed", type=int, default=0)
     p.add_argument("--scenes", default=None, metavar="LIST", help="scene list JSON {type: [ids]} to plan")
     p.add_argument("--max-scenes", type=int, default=None, metavar="N", help="at most N scenes per type")
-    p.add_argument("--strategy", default="topk,hybrid", help="comma-separated strategies (default topk,hybrid)")
+    p.add_argument("--strategy", default="topk,hybrid",
+                   help="comma-separated strategies (default topk,hybrid)")
     p.add_argument("--n-warm", type=int, default=8, help="Warm-K candidates per step (hybrid)")
     p.add_argument("--n-topk", type=int, default=8, help="Top-K candidates per step (hybrid)")
     p.add_argument("--k", type=int, default=8, help="top-K of both samplers")
@@ -71,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
                       temperature=args.temperature, gif_scenes=args.gif)
     summary = run_closed_loop_study(args.checkpoint, data=args.data, scene_list=args.scenes,
                                     synthetic=args.synthetic, synthetic_seed=args.synthetic_seed,
-                                    max_per_type=args.max_scenes, out_dir=args.out, cfg=cfg, device=args.device)
+                                    max_per_type=args.max_scenes, out_dir=args.out, cfg=cfg,
+                                    device=args.device)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

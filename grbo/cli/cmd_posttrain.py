@@ -16,12 +16,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--method", choices=["grbo", "catk", "reinforce"],
                    help="post-training method (overrides the config's 'method')")
-    p.add_argument("--init", required=True, help="policy checkpoint to start from (also the frozen KL reference)")
+    p.add_argument("--init", required=True, help="checkpoint to start from (= the frozen KL reference)")
     p.add_argument("--config", help="YAML config (configs/train/posttrain_*.yaml); defaults = the paper's")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress lines")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted config overrides, e.g. beta=0.05")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. beta=0.05")
     p.set_defaults(func=run)
 
 
@@ -39,5 +39,6 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(2, "no such checkpoint", args.init)
     cfg = load_config(PosttrainConfig, args.config, overrides)
     result = posttrain(cfg, args.init, args.out, resume=args.resume, progress=not args.quiet)
-    print(f"posttrain: {cfg.method} finished; policy -> {result.checkpoint}; curves: grbo plot {result.run_dir}")
+    print(f"posttrain: {cfg.method} finished; policy -> {result.checkpoint}; "
+          f"curves: grbo plot {result.run_dir}")
     return 0

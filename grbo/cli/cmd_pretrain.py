@@ -26,8 +26,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "--out it defaults to OUT/config.yaml")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides, e.g. optim.lr=1e-4")
     p.add_argument("--out", default=None, help="run folder (overrides trainer.out_dir)")
-    p.add_argument("--resume", nargs="?", const=True, default=False, metavar="CKPT",
-                   help="continue from OUT/checkpoints/last.ckpt (or the given checkpoint)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.ckpt")
+    p.add_argument("--resume-from", default=None, metavar="CKPT", help="continue from this Lightning checkpoint")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("--json", action="store_true", help="print a JSON summary at the end")
     p.set_defaults(func=run)
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(dump_config(cfg), end="")
         return 0
-    res = run_pretrain(cfg, resume=args.resume)
+    res = run_pretrain(cfg, resume=args.resume_from or args.resume)
     summary = {"out_dir": str(res.out_dir), "policy": str(res.policy_path) if res.policy_path else None,
                "last_checkpoint": str(res.last_checkpoint), "global_step": res.global_step,
                "metrics": res.metrics}

@@ -39,7 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("rollout", help="WOSAC-shaped closed-loop rollouts of a policy checkpoint",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, metavar="CKPT", help="policy checkpoint (.pt)")
-    p.add_argument("--data", required=True, nargs="+", metavar="PATH", help="Scenario TFRecords, globs or folders")
+    p.add_argument("--data", required=True, nargs="+", metavar="PATH",
+                   help="Scenario TFRecords, globs or folders")
     p.add_argument("--rollouts", type=int, default=WOSAC_ROLLOUTS, help="rollouts per scene (default 32)")
     p.add_argument("--out", required=True, metavar="FILE_OR_DIR")
     p.add_argument("--sampler", default="top_k", choices=sorted(_SAMPLER_OPTIONS))

@@ -44,7 +44,8 @@ def route_arclength(xy: Tensor, route: Tensor, route_valid: Tensor | None = None
     t = t.clamp(0, 1)
     foot = a[..., None, :, :] + t[..., None] * seg[..., None, :, :]
     dist = torch.linalg.norm(xy[..., :, None, :] - foot, dim=-1)
-    dist = torch.where(seg_ok[..., None, :] & (seg_len[..., None, :] > 0), dist, torch.full_like(dist, math.inf))
+    usable = seg_ok[..., None, :] & (seg_len[..., None, :] > 0)
+    dist = torch.where(usable, dist, torch.full_like(dist, math.inf))
     j = dist.argmin(-1, keepdim=True)  # [..., N, 1]
     s = torch.gather(s0[..., None, :].expand_as(dist), -1, j) + torch.gather(t, -1, j) * torch.gather(
         seg_len[..., None, :].expand_as(dist), -1, j)
@@ -84,7 +85,8 @@ def plan_consistency(plans: Tensor, shift: int = STEPS_PER_TOKEN, valid: Tensor 
     """
     if valid is None:
         valid = torch.ones(plans.shape[:-2], dtype=torch.bool, device=plans.device)
-    d = torch.linalg.norm(plans[..., :-1, shift:, :] - plans[..., 1:, :-shift, :], dim=-1).mean(-1)  # [..., R-1]
+    gap = plans[..., :-1, shift:, :] - plans[..., 1:, :-shift, :]
+    d = torch.linalg.norm(gap, dim=-1).mean(-1)  # [..., R-1]
     ok = (valid[..., :-1] & valid[..., 1:]).to(d.dtype)
     return (d * ok).sum(-1) / ok.sum(-1)
 

@@ -23,14 +23,15 @@ def histogram_bins(values: Tensor, min_val: float, max_val: float, num_bins: int
     return torch.where(torch.isnan(v), torch.full_like(b, num_bins - 1), b)
 
 
-def histogram_log_prob(log_values: Tensor, sim_values: Tensor, min_val: float, max_val: float,
-                       num_bins: int, pseudocount: float) -> Tensor:
+def histogram_log_prob(
+    log_values: Tensor, sim_values: Tensor, min_val: float, max_val: float, num_bins: int, pseudocount: float
+) -> Tensor:
     """log_values [B, L], sim_values [B, S] -> [B, L] log-likelihood of each log value under the
     smoothed histogram of the B-th row of ``sim_values``."""
     sim_bins = histogram_bins(sim_values, min_val, max_val, num_bins)
     counts = torch.zeros(sim_values.shape[0], num_bins, dtype=torch.float32, device=sim_values.device)
     counts.scatter_add_(1, sim_bins, torch.ones_like(sim_bins, dtype=torch.float32))
-    counts = counts + torch.tensor(pseudocount, dtype=torch.float32)
+    counts = counts + float(pseudocount)  # python scalar: added in float32, on any device
     logp = torch.log(counts) - torch.log(counts.sum(1, keepdim=True))
     return logp.gather(1, histogram_bins(log_values, min_val, max_val, num_bins))
 

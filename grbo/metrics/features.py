@@ -19,7 +19,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-from grbo.constants import CURRENT_INDEX, DT, NUM_FUTURE_STEPS
+from grbo.constants import CURRENT_INDEX, DT, NUM_FUTURE_STEPS, MapKind
 from grbo.data.scenario import Scenario
 from grbo.errors import DataError
 from grbo.metrics.interaction import distance_to_nearest_object, time_to_collision
@@ -81,14 +81,25 @@ def prepare_context(scn: Scenario, b: int = 0, device: torch.device | str | None
     ids = a.object_id[b, sim]
     ev = ev[torch.argsort(ids[ev])]
     m = scn.map
-    has_edges = bool(((m.kind[b] == 2) & m.valid[b] & (m.length[b] >= 2)).any())
-    edges = road_edges_from_map(m.points[b], m.kind[b], m.start[b], m.length[b], m.valid[b]) if has_edges else None
+    has_edges = bool(((m.kind[b] == MapKind.ROAD_EDGE) & m.valid[b] & (m.length[b] >= 2)).any())
+    edges = (
+        road_edges_from_map(m.points[b], m.kind[b], m.start[b], m.length[b], m.valid[b])
+        if has_edges
+        else None
+    )
     dev = device if device is not None else scn.device
     return WosacContext(
-        scn.scenario_id[b], ids.to(dev), ev.to(dev), (a.kind[b, sim[ev]] + 1).to(dev),
-        a.xyz[b, sim].float().to(dev), a.heading[b, sim].float().to(dev), a.valid[b, sim].to(dev),
-        a.size[b, sim].float().to(dev), edges.to(dev) if edges is not None else None,
-        traffic_light_map_from_scenario(scn, b))
+        scn.scenario_id[b],
+        ids.to(dev),
+        ev.to(dev),
+        (a.kind[b, sim[ev]] + 1).to(dev),
+        a.xyz[b, sim].float().to(dev),
+        a.heading[b, sim].float().to(dev),
+        a.valid[b, sim].to(dev),
+        a.size[b, sim].float().to(dev),
+        edges.to(dev) if edges is not None else None,
+        traffic_light_map_from_scenario(scn, b),
+    )
 
 
 def align_rollouts(ctx: WosacContext, object_ids: Tensor, *arrays: Tensor) -> list[Tensor]:
@@ -98,19 +109,29 @@ def align_rollouts(ctx: WosacContext, object_ids: Tensor, *arrays: Tensor) -> li
     if ids.numel() != ctx.sim_ids.numel() or set(ids.tolist()) != set(ctx.sim_ids.tolist()):
         missing = sorted(set(ctx.sim_ids.tolist()) - set(ids.tolist()))
         extra = sorted(set(ids.tolist()) - set(ctx.sim_ids.tolist()))
-        raise DataError(f"scenario {ctx.scenario_id}: rollout object_ids must be the {ctx.sim_ids.numel()} "
-                        f"tracks valid at step {CURRENT_INDEX}; missing {missing[:10]}, unexpected {extra[:10]}")
+        raise DataError(
+            f"scenario {ctx.scenario_id}: rollout object_ids must be the {ctx.sim_ids.numel()} "
+            f"tracks valid at step {CURRENT_INDEX}; missing {missing[:10]}, unexpected {extra[:10]}"
+        )
     order = (ids[None, :] == ctx.sim_ids[:, None]).float().argmax(1)
     return [x[:, order] for x in arrays]
 
 
-def compute_features(ctx: WosacContext, xyz: Tensor, heading: Tensor, valid: Tensor | None = None) -> Features:
+def compute_features(
+    ctx: WosacContext, xyz: Tensor, heading: Tensor, valid: Tensor | None = None
+) -> Features:
     """Features of R joint futures. xyz [R, N, 80, 3], heading [R, N, 80] (sim_ids order);
     valid [R, N, 80] (None: all valid, as for submissions)."""
     r, n, t = heading.shape
     if t != NUM_FUTURE_STEPS or n != ctx.sim_ids.numel():
-        raise DataError(f"scenario {ctx.scenario_id}: rollouts must be [R, {ctx.sim_ids.numel()}, "
-                        f"{NUM_FUTURE_STEPS}], got {tuple(heading.shape)}")
+        raise DataError(
+            f"scenario {ctx.scenario_id}: rollouts must be [R, {ctx.sim_ids.numel()}, "
+            f"{NUM_FUTURE_STEPS}], got {tuple(heading.shape)}"
+        )
+    if ctx.road_edges is None:
+        raise DataError(
+            f"scenario {ctx.scenario_id}: no road edge with >= 2 points (WOSAC needs them for off-road)"
+        )
     dev = ctx.xyz.device
     xyz, heading = xyz.to(dev, torch.float32), heading.to(dev, torch.float32)
     fut_valid = torch.ones(r, n, t, dtype=torch.bool, device=dev) if valid is None else valid.to(dev)
@@ -127,25 +148,35 @@ def compute_features(ctx: WosacContext, xyz: Tensor, heading: Tensor, valid: Ten
     kin = [k[..., H:] for k in kin]
     size2 = ctx.size[:, :2]
     fut = slice(H, None)
-    dist_obj = distance_to_nearest_object(full_xyz[:, :, fut, :2], full_h[:, :, fut], size2,
-                                          full_v[:, :, fut], ev)
+    dist_obj = distance_to_nearest_object(
+        full_xyz[:, :, fut, :2], full_h[:, :, fut], size2, full_v[:, :, fut], ev
+    )
     zeros = torch.zeros_like(full_xyz[..., 0])
     speed_all = kinematic_features(full_xyz[..., 0], full_xyz[..., 1], zeros, full_h, DT)[0]
-    ttc = time_to_collision(full_xyz[:, :, fut, :2], full_h[:, :, fut], size2, speed_all[:, :, fut],
-                            full_v[:, :, fut], ev)
+    ttc = time_to_collision(
+        full_xyz[:, :, fut, :2], full_h[:, :, fut], size2, speed_all[:, :, fut], full_v[:, :, fut], ev
+    )
     e_valid = full_v[:, ev, fut]
-    if ctx.road_edges is None:
-        raise DataError(f"scenario {ctx.scenario_id}: no road edges (WOSAC needs them for off-road)")
-    dist_edge = box_distance_to_road_edge(e_xyz[:, :, fut], e_h[:, :, fut], ctx.size[ev][None, :, None],
-                                          ctx.road_edges, e_valid)
+    dist_edge = box_distance_to_road_edge(
+        e_xyz[:, :, fut], e_h[:, :, fut], ctx.size[ev][None, :, None], ctx.road_edges, e_valid
+    )
     tl = red_light_violations(e_xyz[..., :2], full_v[:, ev], ctx.lights, from_step=H)[..., fut]
     return Features(
-        object_id=ctx.sim_ids[ev], object_type=ctx.object_type[None].expand(r, -1),
-        valid=e_valid, average_displacement_error=ade,
-        linear_speed=kin[0], linear_acceleration=kin[1], angular_speed=kin[2], angular_acceleration=kin[3],
-        distance_to_nearest_object=dist_obj, collision_per_step=dist_obj < 0.0, time_to_collision=ttc,
-        distance_to_road_edge=dist_edge, offroad_per_step=dist_edge > 0.0,
-        traffic_light_violation_per_step=tl)
+        object_id=ctx.sim_ids[ev],
+        object_type=ctx.object_type[None].expand(r, -1),
+        valid=e_valid,
+        average_displacement_error=ade,
+        linear_speed=kin[0],
+        linear_acceleration=kin[1],
+        angular_speed=kin[2],
+        angular_acceleration=kin[3],
+        distance_to_nearest_object=dist_obj,
+        collision_per_step=dist_obj < 0.0,
+        time_to_collision=ttc,
+        distance_to_road_edge=dist_edge,
+        offroad_per_step=dist_edge > 0.0,
+        traffic_light_violation_per_step=tl,
+    )
 
 
 def log_features(ctx: WosacContext) -> Features:
@@ -153,8 +184,15 @@ def log_features(ctx: WosacContext) -> Features:
     return compute_features(ctx, ctx.xyz[None, :, H:], ctx.heading[None, :, H:], ctx.valid[None, :, H:])
 
 
-def wosac_features(scn: Scenario, x: Tensor, y: Tensor, z: Tensor, heading: Tensor,
-                   object_ids: Tensor, ctx: WosacContext | None = None) -> Features:
+def wosac_features(
+    scn: Scenario,
+    x: Tensor,
+    y: Tensor,
+    z: Tensor,
+    heading: Tensor,
+    object_ids: Tensor,
+    ctx: WosacContext | None = None,
+) -> Features:
     """Features of R rollouts of scene 0 of ``scn``. x, y, z, heading [R, N, 80] in the order of
     ``object_ids [N]`` (any order of the scene's sim agents)."""
     ctx = ctx if ctx is not None else prepare_context(scn)

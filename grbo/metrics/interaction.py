@@ -21,8 +21,9 @@ MAX_HEADING_DIFF_SMALL_OVERLAP = math.radians(10.0)
 SMALL_OVERLAP = 0.5
 
 
-def distance_to_nearest_object(xy: Tensor, heading: Tensor, size: Tensor, valid: Tensor,
-                               eval_pos: Tensor, k: int = 6) -> Tensor:
+def distance_to_nearest_object(
+    xy: Tensor, heading: Tensor, size: Tensor, valid: Tensor, eval_pos: Tensor, k: int = 6
+) -> Tensor:
     """Signed distance from each evaluated object to the nearest other valid object.
 
     xy [R, N, T, 2], heading [R, N, T], size [N, 2] (length, width), valid [R, N, T] bool,
@@ -46,8 +47,15 @@ def distance_to_nearest_object(xy: Tensor, heading: Tensor, size: Tensor, valid:
     lb = torch.where(ok, lb, torch.full_like(lb, 2 * LARGE)).permute(0, 1, 3, 2).reshape(-1, n)
     kk = min(k, n)
     vals, cand = torch.topk(lb, min(kk + 1, n), dim=1, largest=False)  # rows: (r, e, t)
-    rr, ee, tt = (x.reshape(-1) for x in torch.meshgrid(torch.arange(r, device=dev), torch.arange(eval_pos.numel(), device=dev),
-                                                        torch.arange(t, device=dev), indexing="ij"))
+    rr, ee, tt = (
+        x.reshape(-1)
+        for x in torch.meshgrid(
+            torch.arange(r, device=dev),
+            torch.arange(eval_pos.numel(), device=dev),
+            torch.arange(t, device=dev),
+            indexing="ij",
+        )
+    )
     best = _pair_distance(corners, shrink, eval_pos, ok, rr, ee, tt, cand[:, :kk])
     if n > kk:
         redo = (~(best < vals[:, kk])).nonzero()[:, 0]
@@ -57,8 +65,16 @@ def distance_to_nearest_object(xy: Tensor, heading: Tensor, size: Tensor, valid:
     return best.reshape(r, eval_pos.numel(), t)
 
 
-def _pair_distance(corners: Tensor, shrink: Tensor, eval_pos: Tensor, ok: Tensor, rr: Tensor, ee: Tensor,
-                   tt: Tensor, others: Tensor) -> Tensor:
+def _pair_distance(
+    corners: Tensor,
+    shrink: Tensor,
+    eval_pos: Tensor,
+    ok: Tensor,
+    rr: Tensor,
+    ee: Tensor,
+    tt: Tensor,
+    others: Tensor,
+) -> Tensor:
     """Min over ``others [M, K]`` of the rounded-box distance for rows (rr, ee, tt) [M] -> [M]."""
     ego = eval_pos[ee]
     ca = corners[rr, ego, tt][:, None].expand(-1, others.shape[1], -1, -1)  # [M, K, 4, 2]
@@ -129,8 +145,15 @@ def _following(long_dist: Tensor, lat_overlap: Tensor, yaw_diff: Tensor) -> Tens
     return ok & ((lat_overlap < -SMALL_OVERLAP) | (yaw_diff <= MAX_HEADING_DIFF_SMALL_OVERLAP))
 
 
-def time_to_collision(xy: Tensor, heading: Tensor, size: Tensor, speed: Tensor, valid: Tensor,
-                      eval_pos: Tensor, max_pairs: int = 1 << 21) -> Tensor:
+def time_to_collision(
+    xy: Tensor,
+    heading: Tensor,
+    size: Tensor,
+    speed: Tensor,
+    valid: Tensor,
+    eval_pos: Tensor,
+    max_pairs: int = 1 << 21,
+) -> Tensor:
     """WOSAC time to collision with the object ahead, at constant speeds.
 
     xy [R, N, T, 2], heading [R, N, T], size [N, 2], speed [R, N, T] (m/s, may be NaN),
@@ -150,8 +173,9 @@ def time_to_collision(xy: Tensor, heading: Tensor, size: Tensor, speed: Tensor, 
     return torch.cat(out, 0)
 
 
-def _ttc_chunk(xy: Tensor, heading: Tensor, size: Tensor, speed: Tensor, valid: Tensor,
-               eval_pos: Tensor) -> Tensor:
+def _ttc_chunk(
+    xy: Tensor, heading: Tensor, size: Tensor, speed: Tensor, valid: Tensor, eval_pos: Tensor
+) -> Tensor:
     ego_xy, ego_yaw = xy[:, eval_pos, None], heading[:, eval_pos, None]  # [r, E, 1, T, ...]
     ego_len, ego_wid = size[eval_pos, 0][None, :, None, None], size[eval_pos, 1][None, :, None, None]
     yaw_diff = (heading[:, None] - ego_yaw).abs()  # [r, E, N, T]
@@ -171,5 +195,5 @@ def _ttc_chunk(xy: Tensor, heading: Tensor, size: Tensor, speed: Tensor, valid: 
     gap = masked.gather(2, ahead)[:, :, 0]
     ahead_speed = speed[:, None].expand_as(masked).gather(2, ahead)[:, :, 0]
     rel_speed = speed[:, eval_pos] - ahead_speed
-    ttc = torch.minimum(gap / torch.where(rel_speed > 0, rel_speed, 1.0), torch.tensor(MAX_TTC))
+    ttc = (gap / torch.where(rel_speed > 0, rel_speed, 1.0)).clamp(max=MAX_TTC)
     return torch.where(rel_speed > 0.0, ttc, torch.full_like(ttc, MAX_TTC))

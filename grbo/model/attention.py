@@ -18,7 +18,8 @@ _CHUNK_ELEMENTS = 1 << 22  # distance entries per chunk of the neighbour search
 
 
 def radius_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighbors: int, *,
-                     query_valid: Tensor, key_valid: Tensor, exclude_self: bool = False) -> tuple[Tensor, Tensor]:
+                     query_valid: Tensor, key_valid: Tensor,
+                     exclude_self: bool = False) -> tuple[Tensor, Tensor]:
     """The (at most) ``max_neighbors`` nearest valid keys within ``radius`` of each query.
 
     query_xy [B, Q, 2], key_xy [B, N, 2] (same frame, metres), query_valid [B, Q], key_valid [B, N];
@@ -62,7 +63,13 @@ def gather_rows(values: Tensor, idx: Tensor) -> Tensor:
     return values.gather(1, flat).reshape(b, q, n, values.shape[-1])
 
 
-def relative_pose_features(src_xy: Tensor, src_heading: Tensor, dst_xy: Tensor, dst_heading: Tensor) -> Tensor:
+def edge_features(src: Tensor, dst: Tensor) -> Tensor:
+    """``relative_pose_features`` of poses: src [..., 3], dst [..., 3] (broadcastable) -> [..., 3]."""
+    return relative_pose_features(src[..., :2], src[..., 2], dst[..., :2], dst[..., 2])
+
+
+def relative_pose_features(src_xy: Tensor, src_heading: Tensor, dst_xy: Tensor,
+                           dst_heading: Tensor) -> Tensor:
     """Edge features src -> dst: [distance, angle of (src - dst) in dst's heading frame, wrapped
     heading difference src - dst]. xy [..., 2], heading [...] (broadcastable) -> [..., 3]."""
     offset = src_xy - dst_xy

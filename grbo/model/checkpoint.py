@@ -90,7 +90,8 @@ def _vocab_from_dict(d: dict[str, Any]) -> Any:
 def _check_vocab(cfg: ModelConfig, vocab: Any, where: str) -> None:
     k = int(vocab.traj.shape[1])
     if k != cfg.vocab_size:
-        raise ConfigError(f"{where}: vocabulary has K={k} tokens but model_config.vocab_size={cfg.vocab_size}")
+        raise ConfigError(f"{where}: vocabulary has K={k} tokens but "
+                          f"model_config.vocab_size={cfg.vocab_size}")
 
 
 def _check_same_vocab(stored: Any, given: Any, path: str | Path) -> None:

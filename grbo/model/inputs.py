@@ -138,7 +138,8 @@ def last_valid_position(scn: Scenario) -> tuple[Tensor, Tensor]:
     return xy, (last >= 0) & a.mask
 
 
-def build_inputs(scn: Scenario, vocab: Any, tokens: Any = None, *, goal: Tensor | None = None) -> PolicyInputs:
+def build_inputs(scn: Scenario, vocab: Any, tokens: Any = None, *,
+                 goal: Tensor | None = None) -> PolicyInputs:
     """Tokenize a scene (or use ``tokens``, an ``AgentTokens``) and segment its map.
 
     scn: B scenes (scene frame); vocab: the ``MotionVocab`` the policy was trained with;

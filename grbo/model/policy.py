@@ -25,6 +25,7 @@ from grbo.constants import NUM_HISTORY_SLOTS, NUM_TOKEN_SLOTS
 from grbo.errors import ConfigError
 from grbo.model.attention import (
     GatedAttention,
+    edge_features,
     gather_rows,
     masked_fill_rows,
     normalize_rel,
@@ -124,7 +125,8 @@ class SmartPolicy(nn.Module):
         shape, cats = inp.map_shape.flatten(-2), (inp.map_point_type, inp.map_polygon, inp.map_light)
         if xy.shape[1] == 0:  # keep one (invalid) segment so that gathers have a key to point at
             b = xy.shape[0]
-            xy, heading, shape = xy.new_zeros(b, 1, 2), heading.new_zeros(b, 1), shape.new_zeros(b, 1, shape.shape[-1])
+            xy, heading = xy.new_zeros(b, 1, 2), heading.new_zeros(b, 1)
+            shape = shape.new_zeros(b, 1, shape.shape[-1])
             valid, cats = valid.new_zeros(b, 1), tuple(t.new_zeros(b, 1) for t in cats)
         x = (self.map_token_emb(shape) + self.map_point_type_emb(cats[0]) + self.map_polygon_emb(cats[1])
              + self.map_light_emb(cats[2]))
@@ -132,7 +134,7 @@ class SmartPolicy(nn.Module):
                                      query_valid=valid, key_valid=valid, exclude_self=True)
         pose = torch.cat([xy, heading.unsqueeze(-1)], -1)
         src = gather_rows(pose, idx)  # [B, S, n, 3]
-        feat = relative_pose_features(src[..., :2], src[..., 2], xy.unsqueeze(2), heading.unsqueeze(2))
+        feat = edge_features(src, pose.unsqueeze(2))
         rel = self._edge_embedding(self.map_rel_emb, feat, mask)
         for layer in self.map_layers:
             k, v = layer.project_source(x)
@@ -257,7 +259,7 @@ class SmartPolicy(nn.Module):
         src = src.clamp(min=0)
         mask = keep_dst.unsqueeze(-1) & keep_all[:, :, src] & ok
         ps = pose_all[:, :, src]  # [R, A, T, span, 3]
-        feat = relative_pose_features(ps[..., :2], ps[..., 2], pose_dst[..., None, :2], pose_dst[..., None, 2])
+        feat = edge_features(ps, pose_dst.unsqueeze(-2))
         gap = (-offs).to(feat.dtype).expand(feat.shape[:-1]).unsqueeze(-1)
         return src, mask, torch.cat([feat, gap], -1)
 
@@ -283,14 +285,14 @@ class SmartPolicy(nn.Module):
         m_idx, m_mask = radius_neighbors(q_pose[..., :2], map_enc.pose[..., :2], c.pl2a_radius,
                                          c.pl2a_max_neighbors, query_valid=q_valid, key_valid=map_enc.valid)
         src = gather_rows(map_enc.pose, m_idx)
-        m_feat = relative_pose_features(src[..., :2], src[..., 2], q_pose[..., None, :2], q_pose[..., None, 2])
+        m_feat = edge_features(src, q_pose.unsqueeze(-2))
         # agent <-> agent at the same slot and rollout row
         a_pose = pose.transpose(1, 2).reshape(r * t, a, 3)
         a_valid = valid.transpose(1, 2).reshape(r * t, a)
         a_idx, a_mask = radius_neighbors(a_pose[..., :2], a_pose[..., :2], c.a2a_radius, c.a2a_max_neighbors,
                                          query_valid=a_valid, key_valid=a_valid, exclude_self=True)
         src = gather_rows(a_pose, a_idx)
-        a_feat = relative_pose_features(src[..., :2], src[..., 2], a_pose[..., None, :2], a_pose[..., None, 2])
+        a_feat = edge_features(src, a_pose.unsqueeze(-2))
         t_src, t_mask, t_feat = t_edges
         t_rel = self._edge_embedding(self.t_rel_emb, t_feat, t_mask)
         m_rel = self._edge_embedding(self.pl2a_rel_emb, m_feat, m_mask)

@@ -15,7 +15,13 @@ from torch import Tensor
 
 from grbo.constants import CURRENT_INDEX, STEPS_PER_TOKEN
 from grbo.data.scenario import Scenario
-from grbo.metrics.closed_loop import SceneMetrics, mean_abs_accel, plan_consistency, progress_ratio, speed_accel
+from grbo.metrics.closed_loop import (
+    SceneMetrics,
+    mean_abs_accel,
+    plan_consistency,
+    progress_ratio,
+    speed_accel,
+)
 from grbo.plan.planner import Candidates, PlanResult
 from grbo.sim.collision import any_overlap, boxes_overlap
 from grbo.sim.offroad import box_distance_to_road_edge, is_offroad, road_edges_from_map
@@ -57,7 +63,8 @@ def executed_collision(res: PlanResult, size: Tensor) -> Tensor:
     sl = slice(CURRENT_INDEX + 1, None)
     xy, heading, valid = res.xyz[:, sl, :2], res.heading[:, sl], res.valid[:, sl]
     e = res.ego
-    hit = boxes_overlap(xy[e : e + 1], heading[e : e + 1], size[e : e + 1], xy, heading, size[:, None]) & valid
+    hit = boxes_overlap(xy[e : e + 1], heading[e : e + 1], size[e : e + 1], xy, heading, size[:, None])
+    hit &= valid
     hit[e] = False
     return hit.any(0) & valid[e]
 
@@ -77,7 +84,8 @@ def executed_offroad(scn: Scenario, res: PlanResult) -> bool:
     return bool(is_offroad(dist).any())
 
 
-def episode_metrics(scn: Scenario, res: PlanResult, *, strategy: str, scene_type: str, seed: int) -> SceneMetrics:
+def episode_metrics(scn: Scenario, res: PlanResult, *, strategy: str, scene_type: str,
+                    seed: int) -> SceneMetrics:
     """Closed-loop metrics of one executed episode of B = 1 scene ``scn`` (the log)."""
     e = res.ego
     log = scn.agents

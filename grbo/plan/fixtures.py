@@ -88,8 +88,10 @@ def _map(polylines: list[tuple[np.ndarray, MapKind]]) -> MapPolylines:
     return MapPolylines(
         points=_t(points, torch.float32), point_dir=_t(point_dir, torch.float32),
         point_polyline=_t(point_polyline, torch.int64), point_valid=torch.ones(1, m, dtype=torch.bool),
-        kind=_t(np.array(kind, np.int64).reshape(n_p), torch.int64), type=torch.zeros(1, n_p, dtype=torch.int64),
-        feature_id=torch.arange(n_p, dtype=torch.int64)[None], start=_t(np.array(start).reshape(n_p), torch.int64),
+        kind=_t(np.array(kind, np.int64).reshape(n_p), torch.int64),
+        type=torch.zeros(1, n_p, dtype=torch.int64),
+        feature_id=torch.arange(n_p, dtype=torch.int64)[None],
+        start=_t(np.array(start).reshape(n_p), torch.int64),
         length=_t(np.array(length).reshape(n_p), torch.int64), speed_limit=torch.zeros(1, n_p),
         valid=torch.ones(1, n_p, dtype=torch.bool), links=torch.zeros(1, 0, 3, dtype=torch.int64),
         link_valid=torch.zeros(1, 0, dtype=torch.bool))

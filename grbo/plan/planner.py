@@ -206,7 +206,8 @@ class ClosedLoopPlanner:
         return PlanResult(
             xyz=a.xyz[0], heading=a.heading[0], valid=a.valid[0], ego=ego, plans=torch.stack(plans),
             chosen=torch.tensor(chosen), chosen_warm=torch.tensor(chosen_warm), t_warm=torch.tensor(t_ws),
-            actions=len(plans), steps=len(plans) * STEPS_PER_TOKEN, replan_s=torch.tensor(times, dtype=torch.float64))
+            actions=len(plans), steps=len(plans) * STEPS_PER_TOKEN,
+            replan_s=torch.tensor(times, dtype=torch.float64))
 
     def _propose(self, now: Scenario, ego: int, warm: WarmStart | None,
                  gen: torch.Generator) -> tuple[Candidates, int, int]:
@@ -232,7 +233,8 @@ class ClosedLoopPlanner:
         collision, accel = self.cost(now, cand, prev_xy)  # [n, A, T] each
         bon = self.cfg.bon
         if bon.score == "ego":
-            return ego_score(collision[:, ego], accel[:, ego], w_collision=bon.w_collision, w_accel=bon.w_accel)
+            return ego_score(collision[:, ego], accel[:, ego], w_collision=bon.w_collision,
+                             w_accel=bon.w_accel)
         valid = cand.valid[:, :, None].expand_as(collision)
         return global_score(collision, accel, valid, ego, w_collision=bon.w_collision, w_accel=bon.w_accel,
                             w_others=bon.w_others)

@@ -132,7 +132,8 @@ def _junction_and_signal(scn: Scenario, b: int, xy: Tensor, cfg: SceneClassConfi
     limit = math.cos(math.radians(cfg.cross_angle_deg))
     cross, aligned = near & (cos < limit), near & (cos >= limit)
     route_lanes = torch.unique(lown[aligned.any(0)])
-    junction = bool(cross.any()) or _forks(aligned, lown, cfg.fork_samples) or _linked_fork(scn, b, route_lanes)
+    junction = (bool(cross.any()) or _forks(aligned, lown, cfg.fork_samples)
+                or _linked_fork(scn, b, route_lanes))
     sig = scn.signals
     known = (sig.valid[b] & (sig.state[b] != int(SignalState.UNKNOWN))).any(-1) & sig.mask[b]  # [L]
     signal_lanes = sig.lane[b][known]

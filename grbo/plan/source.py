@@ -67,5 +67,6 @@ class EngineSource:
             valid[:warm_rows, warm.agent] = warm.target_valid.to(dev)
             t_warm = warm.t_warm
         ro = self.engine.rollout(self.policy, None, "warm_k", n, gen=gen, inputs=inputs, target=target,
-                                 target_valid=valid, map_enc=map_enc, k=self.k, t_warm=t_warm, temperature=self.temperature)
+                                 target_valid=valid, map_enc=map_enc, k=self.k, t_warm=t_warm,
+                                 temperature=self.temperature)
         return Candidates(traj=ro.traj, pose=ro.pose, valid=ro.token_valid[..., 0])

@@ -94,7 +94,8 @@ def planner_for(policy: Any, strategy: str, cfg: StudyConfig) -> ClosedLoopPlann
     base, over = parse_strategy(strategy)
     bon = dataclasses.replace(cfg.bon, **over)
     if bon.adaptive_t_warm and base != "hybrid":
-        raise ConfigError(f"strategy {strategy!r}: +adaptive needs the hybrid set (it compares Top-K samples)")
+        raise ConfigError(f"strategy {strategy!r}: +adaptive needs the hybrid set "
+                          "(it compares Top-K samples)")
     pcfg = PlannerConfig(strategy=base, bon=bon, others=cfg.others, num_replans=cfg.num_replans)  # type: ignore[arg-type]
     source = EngineSource(policy, k=bon.k, temperature=cfg.temperature)
     return ClosedLoopPlanner(source, SimStepCost(all_agents=bon.score == "global"), pcfg)
@@ -131,7 +132,8 @@ def _world_traj(res: PlanResult) -> torch.Tensor:
 
 
 def select_for_study(scenes: Iterable[Scenario], types: tuple[str, ...] = ("straight", "right_turn"),
-                     max_per_type: int | None = None, unprotected_only: bool = True) -> list[tuple[Scenario, str]]:
+                     max_per_type: int | None = None,
+                     unprotected_only: bool = True) -> list[tuple[Scenario, str]]:
     """Classify scenes (``grbo.plan.scenes``) and keep unprotected ones of the wanted types."""
     out: list[tuple[Scenario, str]] = []
     count = {t: 0 for t in types}
@@ -172,7 +174,8 @@ def markdown_table(summary: Sequence[dict], baseline: str = "topk") -> str:
             if base is not None and r is not base and base["progress_mean"] and base["accel_mean"]:
                 rel_p = f"{100 * (r['progress_mean'] / base['progress_mean'] - 1):+.1f}%"
                 rel_a = f"{100 * (r['accel_mean'] / base['accel_mean'] - 1):+.1f}%"
-            name = "+".join([LABELS.get(r["strategy"].split("+")[0], r["strategy"])] + r["strategy"].split("+")[1:])
+            kind, *opts = r["strategy"].split("+")
+            name = "+".join([LABELS.get(kind, kind), *opts])
             lines.append(
                 f"| {st} ({r['scenes']} scenes x {r['seeds']} seeds) | {name} | "
                 f"{100 * r['progress_mean']:.1f} ± {100 * r['progress_std']:.1f} | "
@@ -255,8 +258,10 @@ def load_study_scenes(data: str | Sequence[str] | None = None, scene_list: str |
     out: list[tuple[Scenario, str]] = []
     if data:
         if scene_list is not None:
-            wanted = {sid: t for t, ids in load_scene_list(scene_list).items() if t != "scenes" for sid in ids}
-            typed = [(s, wanted[s.scenario_id[0]]) for s in read_scenarios(data) if s.scenario_id[0] in wanted]
+            listed = load_scene_list(scene_list).items()
+            wanted = {sid: t for t, ids in listed if t != "scenes" for sid in ids}
+            typed = [(s, wanted[s.scenario_id[0]]) for s in read_scenarios(data)
+                     if s.scenario_id[0] in wanted]
             count: dict[str, int] = {}
             for s, t in typed:
                 if max_per_type is None or count.get(t, 0) < max_per_type:
@@ -298,7 +303,8 @@ def run_closed_loop_study(checkpoint: str | Path | None = None, *, policy: Any =
             "without its goal (train with configs/experiment/pretrain_goal_nano.yaml)")
     scenes = list(scenes or []) + load_study_scenes(data, scene_list, synthetic, synthetic_seed, max_per_type)
     if not scenes:
-        raise ConfigError(f"run_closed_loop_study: no unprotected straight / right-turn scenes in data={data!r} "
+        raise ConfigError("run_closed_loop_study: no unprotected straight / right-turn scenes in "
+                          f"data={data!r} "
                           f"scene_list={scene_list!r} synthetic={synthetic}")
     if cfg.crop_radius is not None:
         scenes = [(crop_agents(s, cfg.crop_radius), t) for s, t in scenes]
@@ -307,7 +313,8 @@ def run_closed_loop_study(checkpoint: str | Path | None = None, *, policy: Any =
     sel: dict[str, Any] = {}
     for s, t in scenes:
         sel.setdefault(t, []).append(s.scenario_id[0])
-    save_scene_list(out / "scenes.json", sel, data=str(data), synthetic=synthetic, synthetic_seed=synthetic_seed)
+    save_scene_list(out / "scenes.json", sel, data=str(data), synthetic=synthetic,
+                    synthetic_seed=synthetic_seed)
     log(f"plan/ {len(scenes)} scenes ({ {t: len(v) for t, v in sel.items()} }), strategies {cfg.strategies}, "
         f"seeds {cfg.seeds}")
     t0 = time.perf_counter()
@@ -316,7 +323,7 @@ def run_closed_loop_study(checkpoint: str | Path | None = None, *, policy: Any =
               "scene_list": str(scene_list) if scene_list else None, "synthetic": synthetic,
               "synthetic_seed": synthetic_seed, "device": device, "torch_threads": torch.get_num_threads(),
               "wall_s": round(time.perf_counter() - t0, 1), "model": _jsonable(model_cfg),
-              "checkpoint_meta": _jsonable({k: v for k, v in meta.items() if isinstance(v, (str, int, float))})}
+              "checkpoint_meta": {k: v for k, v in meta.items() if isinstance(v, (str, int, float))}}
     return write_outputs(out, rows, config, kept, scenes, cfg.gif_stride)
 
 

@@ -57,7 +57,8 @@ class BestOfNConfig:
             if not ok:
                 raise ConfigError(f"BestOfNConfig.{name}={getattr(self, name)!r} is out of range")
         if self.n_warm + self.n_topk < 1:
-            raise ConfigError(f"BestOfNConfig: n_warm={self.n_warm} + n_topk={self.n_topk}: need >= 1 candidate")
+            raise ConfigError(f"BestOfNConfig: n_warm={self.n_warm} + n_topk={self.n_topk}: "
+                              "need >= 1 candidate")
         if self.adaptive_t_warm and self.n_topk < 1:
             raise ConfigError("BestOfNConfig.adaptive_t_warm needs n_topk >= 1 (it compares Top-K samples)")
 

@@ -22,6 +22,7 @@ from torch import Tensor
 from grbo.geometry import box_corners
 
 WOSAC_CORNER_ROUNDING = 0.7
+_SMALL = 24  # up to this many boxes, pairwise_overlap tests all pairs exactly
 
 
 def _point_box_distance(q_local: Tensor, half: Tensor) -> Tensor:
@@ -37,8 +38,9 @@ def _corners_in_frame(corners: Tensor, xy: Tensor, heading: Tensor) -> Tensor:
     return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
 
-def box_signed_distance(xy_a: Tensor, heading_a: Tensor, size_a: Tensor,
-                        xy_b: Tensor, heading_b: Tensor, size_b: Tensor) -> Tensor:
+def box_signed_distance(
+    xy_a: Tensor, heading_a: Tensor, size_a: Tensor, xy_b: Tensor, heading_b: Tensor, size_b: Tensor
+) -> Tensor:
     """Signed distance between rectangles a and b (broadcastable batches) -> [...] metres.
 
     Positive: the Euclidean gap (for separated convex polygons it is attained at a vertex of one
@@ -47,19 +49,24 @@ def box_signed_distance(xy_a: Tensor, heading_a: Tensor, size_a: Tensor,
     """
     corners_a = box_corners(xy_a, heading_a, size_a[..., 0], size_a[..., 1])
     corners_b = box_corners(xy_b, heading_b, size_b[..., 0], size_b[..., 1])
-    return corner_signed_distance(corners_a, xy_a, heading_a, size_a,
-                                  corners_b, xy_b, heading_b, size_b)
+    return corner_signed_distance(corners_a, xy_a, heading_a, size_a, corners_b, xy_b, heading_b, size_b)
 
 
-def corner_signed_distance(corners_a: Tensor, xy_a: Tensor, heading_a: Tensor, size_a: Tensor,
-                           corners_b: Tensor, xy_b: Tensor, heading_b: Tensor,
-                           size_b: Tensor) -> Tensor:
+def corner_signed_distance(
+    corners_a: Tensor,
+    xy_a: Tensor,
+    heading_a: Tensor,
+    size_a: Tensor,
+    corners_b: Tensor,
+    xy_b: Tensor,
+    heading_b: Tensor,
+    size_b: Tensor,
+) -> Tensor:
     """``box_signed_distance`` with the corners [..., 4, 2] already computed (scene frame)."""
     half_a, half_b = (size_a / 2)[..., None, :], (size_b / 2)[..., None, :]
     b_in_a = _corners_in_frame(corners_b, xy_a, heading_a)  # [..., 4, 2]
     a_in_b = _corners_in_frame(corners_a, xy_b, heading_b)
-    gap = torch.cat([_point_box_distance(b_in_a, half_a), _point_box_distance(a_in_b, half_b)],
-                    -1).amin(-1)
+    gap = torch.cat([_point_box_distance(b_in_a, half_a), _point_box_distance(a_in_b, half_b)], -1).amin(-1)
     # Per-axis gaps: the projection of the other box on each axis against [-half, half].
     axes_a = torch.maximum(b_in_a.amin(-2) - half_a[..., 0, :], -half_a[..., 0, :] - b_in_a.amax(-2))
     axes_b = torch.maximum(a_in_b.amin(-2) - half_b[..., 0, :], -half_b[..., 0, :] - a_in_b.amax(-2))
@@ -67,9 +74,15 @@ def corner_signed_distance(corners_a: Tensor, xy_a: Tensor, heading_a: Tensor, s
     return torch.where(sat > 0, gap, sat)
 
 
-def rounded_box_distance(xy_a: Tensor, heading_a: Tensor, size_a: Tensor,
-                         xy_b: Tensor, heading_b: Tensor, size_b: Tensor,
-                         rounding: float = WOSAC_CORNER_ROUNDING) -> Tensor:
+def rounded_box_distance(
+    xy_a: Tensor,
+    heading_a: Tensor,
+    size_a: Tensor,
+    xy_b: Tensor,
+    heading_b: Tensor,
+    size_b: Tensor,
+    rounding: float = WOSAC_CORNER_ROUNDING,
+) -> Tensor:
     """WOSAC signed distance between boxes with rounded corners (broadcastable) -> [...] m.
 
     Each box is shrunk on all sides by ``rounding * min(length, width) / 2``; the result is the
@@ -82,8 +95,9 @@ def rounded_box_distance(xy_a: Tensor, heading_a: Tensor, size_a: Tensor,
     return box_signed_distance(xy_a, heading_a, core_a, xy_b, heading_b, core_b) - shrink_a - shrink_b
 
 
-def boxes_overlap(xy_a: Tensor, heading_a: Tensor, size_a: Tensor,
-                  xy_b: Tensor, heading_b: Tensor, size_b: Tensor) -> Tensor:
+def boxes_overlap(
+    xy_a: Tensor, heading_a: Tensor, size_a: Tensor, xy_b: Tensor, heading_b: Tensor, size_b: Tensor
+) -> Tensor:
     """Separating-axis overlap test (strict: touching boxes do not overlap) -> [...] bool."""
     corners_a = box_corners(xy_a, heading_a, size_a[..., 0], size_a[..., 1])
     corners_b = box_corners(xy_b, heading_b, size_b[..., 0], size_b[..., 1])
@@ -104,10 +118,21 @@ def pairwise_overlap(xy: Tensor, heading: Tensor, size: Tensor, valid: Tensor) -
     separating-axis test, which then runs only on the surviving pairs.
     """
     size = size.expand(*xy.shape[:-1], 2)
+    n = xy.shape[-2]
+    if n <= _SMALL:  # a broad phase does not pay off for a handful of boxes
+        hit = boxes_overlap(
+            xy[..., :, None, :],
+            heading[..., :, None],
+            size[..., :, None, :],
+            xy[..., None, :, :],
+            heading[..., None, :],
+            size[..., None, :, :],
+        )
+        eye = torch.eye(n, dtype=torch.bool, device=xy.device)
+        return hit & ~eye & valid[..., :, None] & valid[..., None, :]
     radius = torch.linalg.vector_norm(size, dim=-1) / 2
     centre_dist = torch.linalg.vector_norm(xy[..., :, None, :] - xy[..., None, :, :], dim=-1)
     near = centre_dist < radius[..., :, None] + radius[..., None, :]
-    n = xy.shape[-2]
     upper = torch.ones(n, n, dtype=torch.bool, device=xy.device).triu(1)
     cand = near & upper & valid[..., :, None] & valid[..., None, :]
     out = torch.zeros(cand.shape, dtype=torch.bool, device=xy.device)
@@ -115,8 +140,14 @@ def pairwise_overlap(xy: Tensor, heading: Tensor, size: Tensor, valid: Tensor) -
     if idx[0].numel() == 0:
         return out
     batch, i, j = idx[:-2], idx[-2], idx[-1]
-    hit = boxes_overlap(xy[(*batch, i)], heading[(*batch, i)], size[(*batch, i)],
-                        xy[(*batch, j)], heading[(*batch, j)], size[(*batch, j)])
+    hit = boxes_overlap(
+        xy[(*batch, i)],
+        heading[(*batch, i)],
+        size[(*batch, i)],
+        xy[(*batch, j)],
+        heading[(*batch, j)],
+        size[(*batch, j)],
+    )
     out[idx] = hit
     return out | out.transpose(-1, -2)
 

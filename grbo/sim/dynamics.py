@@ -32,7 +32,9 @@ class AgentState:
     speed: Tensor
 
 
-def delta_step(xy: Tensor, heading: Tensor, delta_local: Tensor, delta_heading: Tensor) -> tuple[Tensor, Tensor]:
+def delta_step(
+    xy: Tensor, heading: Tensor, delta_local: Tensor, delta_heading: Tensor
+) -> tuple[Tensor, Tensor]:
     """Delta model: xy [..., 2], heading [...], delta_local [..., 2] (agent frame at the step
     start), delta_heading [...] -> (new xy, new heading wrapped to [-pi, pi))."""
     return xy + rotate(delta_local, heading), wrap_angle(heading + delta_heading)
@@ -90,7 +92,9 @@ def inverse_bicycle(xy: Tensor, heading: Tensor, speed0: Tensor, dt: float = DT)
     dh = wrap_angle(heading[..., 1:] - heading[..., :-1])
     chord = torch.linalg.vector_norm(xy[..., 1:, :] - xy[..., :-1, :], dim=-1)
     half = dh / 2
-    ratio = torch.where(half.abs() < 1e-6, 1 + half**2 / 6, half / torch.sin(torch.where(half == 0, 1.0, half)))
+    ratio = torch.where(
+        half.abs() < 1e-6, 1 + half**2 / 6, half / torch.sin(torch.where(half == 0, 1.0, half))
+    )
     forward = (rotate(xy[..., 1:, :] - xy[..., :-1, :], -heading[..., :-1])[..., 0] >= 0).float() * 2 - 1
     dist = chord * ratio * forward
     curvature = torch.where(dist.abs() > 1e-9, dh / torch.where(dist == 0, 1.0, dist), torch.zeros_like(dh))

@@ -42,8 +42,9 @@ def kinematic_validity(valid: Tensor) -> tuple[Tensor, Tensor]:
     return speed_valid, central_valid(speed_valid)
 
 
-def kinematic_features(x: Tensor, y: Tensor, z: Tensor, heading: Tensor,
-                       dt: float = DT) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def kinematic_features(
+    x: Tensor, y: Tensor, z: Tensor, heading: Tensor, dt: float = DT
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """WOSAC kinematic features from positions and headings.
 
     x, y, z, heading [..., T] (m, rad) -> (linear_speed m/s, linear_acceleration m/s^2,
@@ -62,8 +63,9 @@ def kinematic_features(x: Tensor, y: Tensor, z: Tensor, heading: Tensor,
 
 def planar_speed(xy: Tensor, dt: float = DT) -> Tensor:
     """Speed from central differences of positions. xy [..., T, 2] -> [..., T] m/s (NaN ends)."""
-    return kinematic_features(xy[..., 0], xy[..., 1], torch.zeros_like(xy[..., 0]),
-                              torch.zeros_like(xy[..., 0]), dt)[0]
+    return kinematic_features(
+        xy[..., 0], xy[..., 1], torch.zeros_like(xy[..., 0]), torch.zeros_like(xy[..., 0]), dt
+    )[0]
 
 
 def velocity(xy: Tensor, dt: float = DT) -> Tensor:

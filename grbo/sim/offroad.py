@@ -45,9 +45,13 @@ class RoadEdges:
 
     def to(self, device: torch.device | str) -> RoadEdges:
         ix = self.index
-        return RoadEdges(self.start.to(device), self.end.to(device), self.prior.to(device),
-                         self.next.to(device), ChunkIndex(ix.origin.to(device), ix.centre.to(device),
-                                                          ix.radius.to(device), ix.num_segments))
+        return RoadEdges(
+            self.start.to(device),
+            self.end.to(device),
+            self.prior.to(device),
+            self.next.to(device),
+            ChunkIndex(ix.origin.to(device), ix.centre.to(device), ix.radius.to(device), ix.num_segments),
+        )
 
 
 def road_edges_from_polylines(polylines: list[Tensor]) -> RoadEdges:
@@ -72,18 +76,20 @@ def road_edges_from_polylines(polylines: list[Tensor]) -> RoadEdges:
         offset += n
     start, end = torch.cat(starts), torch.cat(ends)
     stretch = torch.tensor([1.0, 1.0, Z_STRETCH])
-    index = build_chunks(torch.stack([start * stretch, end * stretch], 1),
-                         torch.ones(start.shape[0], dtype=torch.bool))
+    index = build_chunks(
+        torch.stack([start * stretch, end * stretch], 1), torch.ones(start.shape[0], dtype=torch.bool)
+    )
     return RoadEdges(start, end, torch.cat(prior), torch.cat(nxt), index)
 
 
-def road_edges_from_map(points: Tensor, kind: Tensor, start: Tensor, length: Tensor,
-                        valid: Tensor) -> RoadEdges:
+def road_edges_from_map(
+    points: Tensor, kind: Tensor, start: Tensor, length: Tensor, valid: Tensor
+) -> RoadEdges:
     """From one scene's ``MapPolylines`` fields (no batch dim): points [M, 3], kind/start/length/
     valid [P]. Keeps ``MapKind.ROAD_EDGE`` polylines in map order."""
     sel = (valid & (kind == MapKind.ROAD_EDGE)).nonzero()[:, 0].tolist()
     pts = points.detach().cpu()
-    polys = [pts[int(start[i]):int(start[i]) + int(length[i])] for i in sel]
+    polys = [pts[int(start[i]) : int(start[i]) + int(length[i])] for i in sel]
     return road_edges_from_polylines(polys)
 
 
@@ -103,9 +109,10 @@ def _segment_terms(q: Tensor, s: Tensor, e: Tensor) -> tuple[Tensor, Tensor, Ten
     return t, d3, d2
 
 
-def signed_distance_to_road_edges(points: Tensor, edges: RoadEdges) -> Tensor:
+def signed_distance_to_road_edges(points: Tensor, edges: RoadEdges, group: int = 1) -> Tensor:
     """WOSAC signed distance of points [..., 3] (scene frame, m) to the road edges -> [...]
-    (negative on the road, positive off-road)."""
+    (negative on the road, positive off-road). ``group``: the flattened points come in runs of
+    this many close neighbours (4 box corners), which share the broad-phase search."""
     shape = points.shape[:-1]
     q = points.reshape(-1, 3).float()
     stretch = torch.tensor([1.0, 1.0, Z_STRETCH], device=q.device)
@@ -122,7 +129,7 @@ def signed_distance_to_road_edges(points: Tensor, edges: RoadEdges) -> Tensor:
         wx, wy, wz = ux - a * t, uy - b * t, (uz - c * t) * Z_STRETCH
         return torch.sqrt(wx * wx + wy * wy + wz * wz)
 
-    best = nearest_segment(q, q * stretch, edges.index, dist3)
+    best = nearest_segment(q, q * stretch, edges.index, dist3, group=group)
     t, _, d2 = _segment_terms(q, edges.start[best], edges.end[best])
 
     def side(j: Tensor) -> Tensor:
@@ -157,12 +164,13 @@ def bottom_corners(xyz: Tensor, heading: Tensor, size: Tensor) -> Tensor:
     return torch.stack([x, y, z], -1)
 
 
-def box_distance_to_road_edge(xyz: Tensor, heading: Tensor, size: Tensor, edges: RoadEdges,
-                              valid: Tensor | None = None) -> Tensor:
+def box_distance_to_road_edge(
+    xyz: Tensor, heading: Tensor, size: Tensor, edges: RoadEdges, valid: Tensor | None = None
+) -> Tensor:
     """Signed distance of the most off-road bottom corner. xyz [..., 3], heading [...],
     size [..., 3] -> [...] m; ``-1e10`` where ``valid`` is False (WOSAC's fill value)."""
     corners = bottom_corners(xyz, heading, size)
-    dist = signed_distance_to_road_edges(corners, edges).amax(-1)
+    dist = signed_distance_to_road_edges(corners, edges, group=4).amax(-1)
     return dist if valid is None else torch.where(valid, dist, torch.full_like(dist, -_LARGE))
 
 

@@ -51,43 +51,60 @@ def build_chunks(bound_points: Tensor, valid: Tensor) -> ChunkIndex:
 DistFn = Callable[[Tensor, Tensor], Tensor]  # (query [Q, D'], segment ids [Q, M]) -> [Q, M]
 
 
-def nearest_segment(query: Tensor, bound_query: Tensor, index: ChunkIndex, dist_fn: DistFn,
-                    k: int = 8, block: int = 2048) -> Tensor:
+def nearest_segment(
+    query: Tensor,
+    bound_query: Tensor,
+    index: ChunkIndex,
+    dist_fn: DistFn,
+    k: int = 8,
+    block: int = 2048,
+    group: int = 1,
+) -> Tensor:
     """Argmin over all segments of ``dist_fn`` for each query (first index on ties).
 
     query [Q, D'] is passed to ``dist_fn``; bound_query [Q, D] lives in the space of the chunk
     spheres, where ``dist_fn >= |bound_query - nearest point of the sphere|`` must hold.
-    Returns segment indices [Q] int64.
+    ``group``: runs of this many consecutive queries lie close together (e.g. the 4 corners of
+    a box) and share the first candidate search. Returns segment indices [Q] int64.
     """
+    if group > 1 and query.shape[0] % group:
+        group = 1
+    block = max(group, block - block % group)
     out = []
     for lo in range(0, query.shape[0], block):
-        out.append(_nearest_block(query[lo:lo + block], bound_query[lo:lo + block], index, dist_fn, k))
+        sl = slice(lo, lo + block)
+        out.append(_nearest_block(query[sl], bound_query[sl], index, dist_fn, k, group))
     if not out:
         return torch.zeros(0, dtype=torch.long, device=query.device)
     return torch.cat(out)
 
 
-def _nearest_block(query: Tensor, bq: Tensor, index: ChunkIndex, dist_fn: DistFn, k: int) -> Tensor:
+def _nearest_block(query: Tensor, bq: Tensor, index: ChunkIndex, dist_fn: DistFn, k: int, group: int) -> Tensor:
     dev = query.device
     c = index.centre.shape[0]
+    centre, radius = index.centre.to(dev), index.radius.to(dev)
     q = bq - index.origin.to(dev)  # float32; the radii carry 1 mm of slack for its rounding
-    lb = torch.cdist(q, index.centre.to(dev)) - index.radius.to(dev)  # [Q, C] lower bounds (may be < 0)
+    qg = q.reshape(-1, group, q.shape[-1])
+    mid = qg.mean(1)
+    spread = torch.linalg.vector_norm(qg - mid[:, None], dim=-1).amax(1) + 1e-3  # [Q / group]
+    lb_group = torch.cdist(mid, centre) - radius - spread[:, None]  # lower bound for every member
     kk = min(k, c)
-    vals, chunks = torch.topk(lb, min(kk + 1, c), dim=1, largest=False)
+    vals, chunks = torch.topk(lb_group, min(kk + 1, c), dim=1, largest=False)
+    vals, chunks = vals.repeat_interleave(group, 0), chunks.repeat_interleave(group, 0)
     best, best_val = _search(query, chunks[:, :kk], index, dist_fn)
     if c <= kk:
         return best
-    # Rows whose answer could still be beaten: search every chunk whose bound is below it.
+    # Rows whose answer could still be beaten: search every chunk whose own bound is below it.
     todo = (~(best_val + _EPS < vals[:, kk])).nonzero()[:, 0]
     if todo.numel() == 0:
         return best
-    need = (lb[todo] <= best_val[todo, None] + _EPS).sum(1)
+    lb = torch.cdist(q[todo], centre) - radius  # [K, C]
+    need = (lb <= best_val[todo, None] + _EPS).sum(1)
     bucket = torch.ceil(torch.log2(need.clamp(min=1).float())).long()
     for b in bucket.unique().tolist():
-        rows = todo[bucket == b]
-        width = min(c, 2 ** b)
-        _, ch = torch.topk(lb[rows], width, dim=1, largest=False)
-        best[rows] = _search(query[rows], ch, index, dist_fn)[0]
+        sel = bucket == b
+        _, ch = torch.topk(lb[sel], min(c, 2**b), dim=1, largest=False)
+        best[todo[sel]] = _search(query[todo[sel]], ch, index, dist_fn)[0]
     return best
 
 
@@ -99,12 +116,3 @@ def _search(query: Tensor, chunks: Tensor, index: ChunkIndex, dist_fn: DistFn) -
     dist = dist_fn(query, seg)
     arg = dist.argmin(1)  # first minimum
     return seg.gather(1, arg[:, None])[:, 0], dist.gather(1, arg[:, None])[:, 0]
-
-
-def _brute(query: Tensor, num_segments: int, dist_fn: DistFn, block: int = 256) -> Tensor:
-    out = []
-    ids = torch.arange(num_segments, device=query.device)
-    for lo in range(0, query.shape[0], block):
-        qb = query[lo:lo + block]
-        out.append(dist_fn(qb, ids.expand(qb.shape[0], -1)).argmin(1))
-    return torch.cat(out)

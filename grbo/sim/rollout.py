@@ -101,8 +101,10 @@ class RolloutEngine:
         for key, val in out.items():
             if val is not None:
                 full[key] = _put(full[key], rows, val)
-        full["pose"], full["traj"] = inputs.to_scene(full["pose_work"]), inputs.to_scene(full.pop("traj_work"))
-        return Rollout(**full, group_size=g, inputs=inputs, scn=scn.repeat_interleave(g) if scn is not None else None)
+        full["pose"] = inputs.to_scene(full["pose_work"])
+        full["traj"] = inputs.to_scene(full.pop("traj_work"))
+        scn_g = scn.repeat_interleave(g) if scn is not None else None
+        return Rollout(**full, group_size=g, inputs=inputs, scn=scn_g)
 
     def _targets(self, inp: Any, g: int, target: Tensor | str | None,
                  valid: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
@@ -133,7 +135,8 @@ class RolloutEngine:
         active = rep(inp.sim_mask & inp.agent_mask)
         box = torch.tensor([CANONICAL_BOX[i] for i in range(NUM_TOKEN_TYPES)], device=dev)[ttype]
         pose = rep(inp.pose[:, :, NUM_HISTORY_SLOTS - 1])
-        rec: dict[str, list[Tensor]] = {key: [] for key in ("tokens", "logp", "entropy", "pose_work", "traj", "logits")}
+        keys = ("tokens", "logp", "entropy", "pose_work", "traj", "logits")
+        rec: dict[str, list[Tensor]] = {key: [] for key in keys}
         for s in range(self.num_steps):
             flat_pose, flat_type = pose.reshape(-1, 3), ttype.reshape(-1)
             ctx = StepContext(

@@ -54,12 +54,18 @@ def _padded_lanes(lanes: list[Tensor]) -> tuple[Tensor, Tensor]:
     lmax = max(p.shape[0] for p in lanes)
     pts = torch.zeros(len(lanes), lmax, 2)
     for i, p in enumerate(lanes):
-        pts[i, :p.shape[0]] = p
+        pts[i, : p.shape[0]] = p
     return pts, torch.tensor([p.shape[0] for p in lanes])
 
 
-def build_traffic_light_map(lanes: list[Tensor], lane_ids: list[int], signal_lane_id: Tensor,
-                            state: Tensor, valid: Tensor, stop_point: Tensor) -> TrafficLightMap:
+def build_traffic_light_map(
+    lanes: list[Tensor],
+    lane_ids: list[int],
+    signal_lane_id: Tensor,
+    state: Tensor,
+    valid: Tensor,
+    stop_point: Tensor,
+) -> TrafficLightMap:
     """lanes: surface-street lane polylines [n_i, >= 2] (map order) with their ids; signals:
     lane id [L], state [L, T], valid [L, T], stop_point [L, >= 2] (scene frame)."""
     keep = [i for i, p in enumerate(lanes) if p.shape[0] >= 2]
@@ -70,10 +76,18 @@ def build_traffic_light_map(lanes: list[Tensor], lane_ids: list[int], signal_lan
     is_red = ((state == SignalState.ARROW_STOP) | (state == SignalState.STOP)) & valid
     if not lanes:
         z2 = torch.zeros(0, 2)
-        return TrafficLightMap(z2, z2, torch.zeros(0, dtype=torch.long), ids, None,
-                               torch.zeros(num_t, len(sig_id), 2), torch.zeros(num_t, len(sig_id), 2),
-                               torch.zeros(num_t, len(sig_id)), sig_id,
-                               torch.zeros(num_t, len(sig_id), dtype=torch.bool))
+        return TrafficLightMap(
+            z2,
+            z2,
+            torch.zeros(0, dtype=torch.long),
+            ids,
+            None,
+            torch.zeros(num_t, len(sig_id), 2),
+            torch.zeros(num_t, len(sig_id), 2),
+            torch.zeros(num_t, len(sig_id)),
+            sig_id,
+            torch.zeros(num_t, len(sig_id), dtype=torch.bool),
+        )
     pts, npts = _padded_lanes(lanes)
     lmax = pts.shape[1]
     # Segment j of lane i is kept when its start is a real point: j <= n_i - 1 (and j <= lmax - 2).
@@ -103,14 +117,20 @@ def build_traffic_light_map(lanes: list[Tensor], lane_ids: list[int], signal_lan
 def traffic_light_map_from_scenario(scn, b: int = 0) -> TrafficLightMap:  # noqa: ANN001
     """Build from scene ``b`` of a ``Scenario``: surface-street lanes and all signal rows."""
     mp, sig = scn.map, scn.signals
-    sel = (mp.valid[b] & (mp.kind[b] == MapKind.LANE) & (mp.type[b] == LaneType.SURFACE_STREET))
+    sel = mp.valid[b] & (mp.kind[b] == MapKind.LANE) & (mp.type[b] == LaneType.SURFACE_STREET)
     idx = sel.nonzero()[:, 0].tolist()
     pts = mp.points[b].detach().cpu()
-    lanes = [pts[int(mp.start[b, i]):int(mp.start[b, i]) + int(mp.length[b, i])] for i in idx]
+    lanes = [pts[int(mp.start[b, i]) : int(mp.start[b, i]) + int(mp.length[b, i])] for i in idx]
     ids = [int(mp.feature_id[b, i]) for i in idx]
     m = sig.mask[b].cpu()
-    return build_traffic_light_map(lanes, ids, sig.lane_id[b][m].cpu(), sig.state[b][m].cpu(),
-                                   sig.valid[b][m].cpu(), sig.stop_point[b][m].cpu())
+    return build_traffic_light_map(
+        lanes,
+        ids,
+        sig.lane_id[b][m].cpu(),
+        sig.state[b][m].cpu(),
+        sig.valid[b][m].cpu(),
+        sig.stop_point[b][m].cpu(),
+    )
 
 
 def nearest_lane_id(xy: Tensor, tl: TrafficLightMap) -> Tensor:
@@ -138,11 +158,12 @@ def red_light_violations(xy: Tensor, valid: Tensor, tl: TrafficLightMap, from_st
         return out
     steps = slice(from_step, xy.shape[-2])
     start, direction = tl.stop_start.to(dev), tl.stop_dir.to(dev)
-    rel = _divide_no_nan(((xy[..., None, :] - start) * direction).sum(-1),
-                         (direction * direction).sum(-1))  # [..., T, L]
+    rel = _divide_no_nan(
+        ((xy[..., None, :] - start) * direction).sum(-1), (direction * direction).sum(-1)
+    )  # [..., T, L]
     stop_t = tl.stop_t.to(dev)
     behind, ahead = rel < stop_t, rel > stop_t
-    crossed = behind[..., from_step - 1:-1, :] & ahead[..., from_step:, :]
+    crossed = behind[..., from_step - 1 : -1, :] & ahead[..., from_step:, :]
     cand = valid[..., steps, None] & tl.red.to(dev)[steps] & crossed  # [..., T', L]
     where = cand.any(-1).nonzero(as_tuple=True)
     if where[0].numel() == 0:

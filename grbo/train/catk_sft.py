@@ -100,7 +100,8 @@ class CatkMethod:
         self.policy.train()
         enc = repeat_map_encoding(self.policy.encode_map(batch.inputs), 1)
         logits = self.policy(batch.rollout_inputs, map_enc=enc)[:, :, PRED]  # [B, A, 16, K]
-        ce = token_cross_entropy(logits, batch.labels, batch.label_mask, label_smoothing=self.cfg.label_smoothing)
+        ce = token_cross_entropy(logits, batch.labels, batch.label_mask,
+                                 label_smoothing=self.cfg.label_smoothing)
         with torch.no_grad():
             logp_all = torch.log_softmax(logits.float(), -1)
             logp = logp_all.gather(-1, batch.tokens.clamp(min=0).unsqueeze(-1)).squeeze(-1)

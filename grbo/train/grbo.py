@@ -87,8 +87,8 @@ class RLMethodBase:
             inputs = c.ro.inputs
             r_inputs = future_inputs(c.ro)
             ref_scored, _ = score_tokens(self.ref, inputs, r_inputs, c.ro.tokens, g)
-        batch = RLBatch(inputs=inputs, rollout_inputs=r_inputs, tokens=c.ro.tokens, mask=c.mask, reward=reward,
-                        adv=adv, logp_ref=ref_scored.logp, rollout_logp=c.ro.logp)
+        batch = RLBatch(inputs=inputs, rollout_inputs=r_inputs, tokens=c.ro.tokens, mask=c.mask,
+                        reward=reward, adv=adv, logp_ref=ref_scored.logp, rollout_logp=c.ro.logp)
         stats = rollout_stats(c, g, adv, self.vocab_size)
         _, n_rollouts = nested_mean(torch.zeros_like(c.mask, dtype=torch.float32), c.mask)
         return batch, stats, float(n_rollouts)
@@ -98,7 +98,8 @@ class RLMethodBase:
 
     def score(self, batch: RLBatch):
         self.policy.eval()  # dropout off: epoch-0 ratios are exactly 1
-        scored, _ = score_tokens(self.policy, batch.inputs, batch.rollout_inputs, batch.tokens, self.group_size)
+        scored, _ = score_tokens(self.policy, batch.inputs, batch.rollout_inputs, batch.tokens,
+                                 self.group_size)
         return scored
 
     def common_stats(self, batch: RLBatch, logp: Tensor, entropy: Tensor) -> dict[str, float]:

@@ -12,7 +12,9 @@ Layout of a run folder ``OUT`` (``trainer.out_dir`` or ``--out``):
                                     ``grbo rollout / evaluate / posttrain --checkpoint``
 
 Every checkpoint file is written to a temporary file and renamed (``grbo.fsutil``), so a kill never
-leaves a truncated checkpoint behind.
+leaves a truncated checkpoint behind. Resuming restores model, optimizer, LR scheduler, loop counters,
+RNG states and the data position; the LR schedule keeps the length it was started with (a resume
+with a larger ``max_steps`` trains on at the schedule's floor).
 """
 
 from __future__ import annotations

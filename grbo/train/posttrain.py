@@ -168,7 +168,8 @@ class _Run:
         state = torch.load(path, map_location=self.device, weights_only=False)
         if state["config"] != to_dict(self.cfg):
             changed = sorted(k for k in state["config"] if state["config"][k] != to_dict(self.cfg).get(k))
-            raise ConfigError(f"{path}: the run was started with a different config (changed: {', '.join(changed)})")
+            raise ConfigError(f"{path}: the run was started with a different config "
+                              f"(changed: {', '.join(changed)})")
         self.policy.load_state_dict(state["policy"])
         self.opt.load_state_dict(state["optimizer"])
         self.sched.load_state_dict(state["scheduler"])
@@ -274,7 +275,8 @@ def run_iteration(run: _Run) -> list[dict[str, float]]:
             if not torch.isfinite(loss):
                 raise NonFiniteError(
                     f"optimiser step {run.step} (iteration {run.iteration}, micro-batch {m}): loss is "
-                    f"{float(loss.detach())}; stopping. Last good state: {run.run_dir / 'checkpoints' / 'last.pt'}")
+                    f"{float(loss.detach())}; stopping. Last good state: "
+                    f"{run.run_dir / 'checkpoints' / 'last.pt'}")
             (loss * (weight / total_weight)).backward()
             loss_parts.append(({"train/loss": float(loss.detach()), **stats}, weight))
         grad_norm = _clip_and_check(run)
@@ -307,7 +309,8 @@ def _clip_and_check(run: _Run) -> float:
 
 
 def posttrain(cfg: PosttrainConfig, init: str | Path | tuple, out: str | Path, *, resume: bool = False,
-              scenes: list | None = None, on_iteration: Callable[[int, list[dict[str, float]]], None] | None = None,
+              scenes: list | None = None,
+              on_iteration: Callable[[int, list[dict[str, float]]], None] | None = None,
               progress: bool = True) -> PosttrainResult:
     """Post-train the policy of checkpoint ``init`` with ``cfg.method``; returns the run directory,
     the final checkpoint (loadable by ``grbo.model.checkpoint.load_policy``) and the last row.

@@ -40,7 +40,8 @@ class RewardConfig:
         for name in ("accel_limit", "yaw_rate_limit", "lat_accel_limit"):
             v = tuple(getattr(self, name))
             if len(v) != 3 or min(v) <= 0:
-                raise ConfigError(f"reward.{name}={v}: need three positive limits (vehicle, pedestrian, cyclist)")
+                raise ConfigError(f"reward.{name}={v}: need three positive limits "
+                                  "(vehicle, pedestrian, cyclist)")
             object.__setattr__(self, name, tuple(float(x) for x in v))
 
 
@@ -59,7 +60,8 @@ class PosttrainDataConfig:
             object.__setattr__(self, "train", (self.train,))
         object.__setattr__(self, "train", tuple(str(p) for p in self.train))
         if self.train and self.synthetic is not None:
-            raise ConfigError(f"data.train={list(self.train)} and data.synthetic={self.synthetic}: give one of them")
+            raise ConfigError(f"data.train={list(self.train)} and data.synthetic={self.synthetic}: "
+                              "give one of them")
         if not 0.0 < self.subset <= 1.0:
             raise ConfigError(f"data.subset={self.subset}: must be in (0, 1]")
 

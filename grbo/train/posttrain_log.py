@@ -101,8 +101,9 @@ def check_subset(path: Path, ids: list[str]) -> None:
     """On resume: the saved subset must equal the recomputed one."""
     saved = [line.strip() for line in path.read_text().splitlines() if line.strip()]
     if saved != list(ids):
-        raise ConfigError(f"{path}: the saved training subset ({len(saved)} scenes) differs from the one this "
-                          f"data and config give ({len(ids)} scenes); resume with the same data and config")
+        raise ConfigError(f"{path}: the saved training subset ({len(saved)} scenes) differs from the one "
+                          f"this data and config give ({len(ids)} scenes); resume with the same data "
+                          "and config")
 
 
 def iteration_scenes(iteration: int, n_scenes: int, batch: int, seed: int) -> tuple[int, list[int]]:

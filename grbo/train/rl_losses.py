@@ -36,7 +36,8 @@ def group_advantages(reward: Tensor, group_size: int, normalize_std: bool = Fals
     if reward.dim() != 2:
         raise ValueError(f"group_advantages: reward must be [B*G, A], got shape {tuple(reward.shape)}")
     if group_size < 1 or reward.shape[0] % group_size:
-        raise ValueError(f"group_advantages: {reward.shape[0]} rows are not a multiple of group_size={group_size}")
+        raise ValueError(f"group_advantages: {reward.shape[0]} rows are not a multiple of "
+                         f"group_size={group_size}")
     r = reward.reshape(-1, group_size, reward.shape[1])  # [B, G, A]
     adv = r - r.mean(1, keepdim=True)
     if normalize_std:
@@ -125,7 +126,8 @@ def grbo_objective(logp: Tensor, logp_old: Tensor, logp_ref: Tensor, adv: Tensor
     """
     if not (logp.shape == logp_old.shape == logp_ref.shape == mask.shape):
         raise ValueError(f"grbo_objective: shapes differ: logp {tuple(logp.shape)}, logp_old "
-                         f"{tuple(logp_old.shape)}, logp_ref {tuple(logp_ref.shape)}, mask {tuple(mask.shape)}")
+                         f"{tuple(logp_old.shape)}, logp_ref {tuple(logp_ref.shape)}, "
+                         f"mask {tuple(mask.shape)}")
     surrogate, ratio, clipped = clipped_ratio_objective(logp, logp_old.detach(), adv.unsqueeze(-1), mask,
                                                         eps_low, eps_high)
     kl = k3_kl(logp, logp_ref.detach())

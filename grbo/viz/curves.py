@@ -165,7 +165,8 @@ def beta_sweep_points(runs: list[RunLog]) -> tuple[list[dict[str, float]], bool]
     for run, ev in zip(runs, evals):
         beta = float(run.config.get("beta", math.nan)) if run.config else math.nan
         if evaluated:
-            points.append({"beta": beta, "collision": ev["collision_rate"], "realism": ev["realism_meta_metric"],
+            points.append({"beta": beta, "collision": ev["collision_rate"],
+                           "realism": ev["realism_meta_metric"],
                            "name": run.name})
         else:
             points.append({"beta": beta, "collision": _last(run, "rollout/collision_rate"),
@@ -183,7 +184,8 @@ def beta_sweep_figure(runs: list[RunLog]) -> Figure:
     ax.plot(xs, ys, "-o", color="tab:blue", alpha=0.8)
     for p in points:
         label = f"beta={p['beta']:g}" if not math.isnan(p["beta"]) else p["name"]
-        ax.annotate(label, (p["realism"], p["collision"]), textcoords="offset points", xytext=(5, 4), fontsize=8)
+        ax.annotate(label, (p["realism"], p["collision"]), textcoords="offset points", xytext=(5, 4),
+                    fontsize=8)
     if evaluated:
         ax.set_xlabel("realism meta-metric (higher is better)")
         ax.set_ylabel("collision rate (evaluation)")
@@ -209,7 +211,8 @@ def plot_runs(run_dirs: list[str | Path], out_dir: str | Path, smooth: int = 1) 
     runs = [read_run(d) for d in run_dirs]
     out = Path(out_dir)
     metrics = metric_names(runs)
-    written = [save_figure(curve_figure(runs, m, smooth), out / f"{m.replace('/', '_')}.png") for m in metrics]
+    written = [save_figure(curve_figure(runs, m, smooth), out / f"{m.replace('/', '_')}.png")
+               for m in metrics]
     written.append(save_figure(overview_figure(runs, metrics, smooth), out / "overview.png"))
     if len(runs) > 1:
         written.append(save_figure(beta_sweep_figure(runs), out / "beta_sweep.png"))

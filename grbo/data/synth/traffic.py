@@ -117,7 +117,7 @@ class Simulator:
         k = (self.s[:, None] >= r.lane_off[self.rr]).sum(1) - 1
         lane = r.lane_ids[self.rr, np.maximum(k, 0)]
         s_loc = self.s - r.lane_off[self.rr, np.maximum(k, 0)]
-        s_in_i = r.lane_table[self.rr][:, lane] + s_loc[None]  # [N, N] j's position along i's route
+        s_in_i = r.lane_table[self.rr[:, None], lane[None]] + s_loc[None]  # [N, N] j's position along i's route
         gap = s_in_i - self.s[:, None] - (self.length[:, None] + self.length[None]) / 2
         ok = present[:, None] & present[None] & (s_in_i > self.s[:, None]) & self.moving[None]
         np.fill_diagonal(ok, False)
@@ -130,25 +130,19 @@ class Simulator:
         c, s = np.cos(h), np.sin(h)
         dx, dy = xy[None, :, 0] - xy[:, None, 0], xy[None, :, 1] - xy[:, None, 1]
         lon = c[:, None] * dx + s[:, None] * dy
-        lat = -s[:, None] * dx + c[:, None] * dy
-        dh = h[None] - h[:, None]
-        ext_lon = np.abs(np.cos(dh)) * self.length[None] / 2 + np.abs(np.sin(dh)) * self.width[None] / 2
-        ext_lat = np.abs(np.sin(dh)) * self.length[None] / 2 + np.abs(np.cos(dh)) * self.width[None] / 2
-        gap = lon - self.length[:, None] / 2 - ext_lon
-        ok = (
-            present[:, None]
-            & present[None]
-            & (lon > 0)
-            & (lon < 20)
-            & (np.abs(lat) < self.width[:, None] / 2 + ext_lat + 0.25)
-        )
-        same_ped = self.ped[:, None] & self.ped[None]
-        ok &= ~(same_ped & (np.cos(dh) < 0.3))  # opposing pedestrian flows pass each other
+        lat = np.abs(c[:, None] * dy - s[:, None] * dx)
+        cos_dh = c[:, None] * c[None] + s[:, None] * s[None]  # cos(h_j - h_i) without trig on pairs
+        ac, as_ = np.abs(cos_dh), np.sqrt(np.maximum(1.0 - cos_dh * cos_dh, 0.0))
+        half_l, half_w = self.length / 2, self.width / 2
+        gap = lon - half_l[:, None] - (ac * half_l[None] + as_ * half_w[None])
+        ok = (lon > 0) & (lon < 20) & (lat < half_w[:, None] + as_ * half_l[None] + ac * half_w[None] + 0.25)
+        ok &= present[:, None] & present[None]
+        ok &= ~(self.ped[:, None] & self.ped[None] & (cos_dh < -0.5))  # opposing pedestrian flows pass
         np.fill_diagonal(ok, False)
         gap = np.where(ok, gap, np.inf)
         j = gap.argmin(1)
-        along = np.maximum(self.v[j] * np.cos(dh[np.arange(len(j)), j]), 0.0)
-        return gap[np.arange(len(j)), j], along
+        rows = np.arange(len(j))
+        return gap[rows, j], np.maximum(self.v[j] * cos_dh[rows, j], 0.0)
 
     # ---- junction logic ------------------------------------------------------------------
     def _gate(self, t: int, front: np.ndarray) -> np.ndarray:
