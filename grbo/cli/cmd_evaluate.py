@@ -55,7 +55,7 @@ def read_scene_list(path: str | Path) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     from grbo.data.dataset import load_scenarios
-    from grbo.evaluation.openloop import dist_rank, evaluate_policy, gather_rank_results, write_rank_rows
+    from grbo.evaluation.openloop import dist_rank, evaluate_policy, write_rank_rows
     from grbo.evaluation.report import load_results, select_top_fraction, write_results
     from grbo.fsutil import atomic_write_json
     from grbo.model.checkpoint import load_policy

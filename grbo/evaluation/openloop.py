@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from grbo.constants import CURRENT_INDEX, WOSAC_ROLLOUTS
+from grbo.constants import WOSAC_ROLLOUTS
 from grbo.data.scenario import Scenario, collate
 from grbo.fsutil import atomic_write_text
 
@@ -37,24 +37,20 @@ def scene_seed(seed: int, scenario_id: str) -> int:
 
 
 def wosac_arrays(ro: Any, b: int, scn: Scenario) -> dict[str, np.ndarray]:
-    """Rollouts of scene b in the WOSAC / test-vector npz layout.
+    """Rollouts of scene b in the WOSAC / test-vector npz layout (numpy, float32).
 
     ro: a ``grbo.sim.rollout.Rollout`` of B scenes x G rollouts; scn: the B scenes (not repeated).
-    Returns x, y, z, heading float32 [G, N, 80] for the N sim agents (valid at step 10, scenario
-    track order), object_ids int64 [N], scenario_id. z is the logged z at step 10, held constant.
+    Returns x, y, z, heading [G, N, 80] for the N sim agents (valid at step 10, scenario track
+    order), object_ids int64 [N], scenario_id; z is the logged z at step 10, held constant.
     """
+    from grbo.metrics.realism import rollouts_from_traj
+
     g = ro.group_size
-    sim = scn.agents.sim_mask[b]
-    traj = ro.traj[b * g:(b + 1) * g][:, sim]  # [G, N, 80, 3]
-    z = scn.agents.xyz[b, sim, CURRENT_INDEX, 2]  # [N]
-    t = traj.detach().float().cpu()
-    return {
-        "x": t[..., 0].numpy(), "y": t[..., 1].numpy(),
-        "z": z.float().cpu()[None, :, None].expand(t.shape[0], -1, t.shape[2]).contiguous().numpy(),
-        "heading": t[..., 2].numpy(),
-        "object_ids": scn.agents.object_id[b, sim].cpu().numpy().astype(np.int64),
-        "scenario_id": np.array(scn.scenario_id[b]),
-    }
+    arrays = rollouts_from_traj(scn, ro.traj[b * g:(b + 1) * g].detach(), b)
+    out = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in arrays.items() if k != "object_ids"}
+    out["object_ids"] = arrays["object_ids"].cpu().numpy().astype(np.int64)
+    out["scenario_id"] = np.array(scn.scenario_id[b])
+    return out
 
 
 def scene_row(scenario_id: str, metrics: dict[str, Any], num_agents: int) -> dict[str, Any]:

@@ -7,6 +7,13 @@ from grbo.errors import GrboError
 from grbo.experiments.pipeline import Profile
 
 PROFILES: dict[str, Profile] = {
+    # a minute-long end-to-end check of every stage (tests, CI)
+    "smoke": Profile(
+        name="smoke", train_scenes=6, val_scenes=3,
+        pretrain_overrides=("trainer.max_steps=6", "trainer.progress_bar=false", "model.preset=nano"),
+        posttrain_overrides={"grbo": ("data.subset=0.5", "max_iterations=1", "group_size=2"),
+                             "catk": ("data.subset=0.5", "max_iterations=1")},
+        methods=("grbo",), rollouts=2, safety_fraction=0.34),
     "demo": Profile(
         name="demo", train_scenes=40, val_scenes=10,
         pretrain_overrides=("trainer.max_steps=400",),

@@ -2,7 +2,8 @@
 
 Shapes: R rollouts, E evaluated objects, N simulated objects (the evaluated ones included, at
 positions ``eval_pos``), T steps. Scene frame, metres, radians, seconds. Batched over rollouts,
-objects and steps; ``max_pairs`` bounds the memory by processing rollouts in chunks.
+objects and steps. The distance uses a bounding-circle broad phase and the official Minkowski
+construction for the exact part; ``max_pairs`` bounds the TTC memory by chunking rollouts.
 """
 
 from __future__ import annotations

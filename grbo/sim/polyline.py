@@ -79,7 +79,9 @@ def nearest_segment(
     return torch.cat(out)
 
 
-def _nearest_block(query: Tensor, bq: Tensor, index: ChunkIndex, dist_fn: DistFn, k: int, group: int) -> Tensor:
+def _nearest_block(
+    query: Tensor, bq: Tensor, index: ChunkIndex, dist_fn: DistFn, k: int, group: int
+) -> Tensor:
     dev = query.device
     c = index.centre.shape[0]
     centre, radius = index.centre.to(dev), index.radius.to(dev)

@@ -1,0 +1,12 @@
+# GRBO inside `grbo demo` / `grbo reproduce`: the paper's objective and defaults
+# (G = 8, beta = 0.1, eps 0.2 / 0.4, no std normalisation, collision-only reward, 10% subset),
+# with the effective batch scaled down for 2 CPU cores.
+base: ../train/posttrain_grbo.yaml
+effective_batch: 8
+micro_batch: 2
+top_k: 48
+lr: 1.0e-4
+data:
+  subset: 0.1
+  max_agents: 48
+device: cpu

@@ -1,0 +1,60 @@
+"""GRBO learns: on a few dense interactive synthetic scenes, a quickly pre-trained small model
+post-trained with GRBO for a bounded number of iterations collides at least 30% less (relative)
+in fixed-seed evaluation rollouts, while the KL to the reference stays small.
+
+Slow (a few minutes on one CPU core): ``pytest -m slow tests/test_posttrain_learning.py``.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from grbo.data.scenario import collate
+from grbo.model.checkpoint import load_policy
+from grbo.sim.rollout import RolloutEngine
+from grbo.train.posttrain import posttrain
+from grbo.train.posttrain_config import RewardConfig
+from grbo.train.rewards import compute_rewards
+from grbo.train.rl_losses import k3_kl
+from grbo.train.rollout_batch import future_inputs, rollout_valid_10hz, score_tokens
+
+from _posttrain_helpers import pretrain, small_config, synthetic_scenes, tiny_policy
+
+EVAL_ROLLOUTS = 16  # per scene, fixed generator seed
+TOP_K = 8
+KL_BOUND = 0.25  # nats per sampled token (k3 estimate against the pre-trained reference)
+
+
+def evaluate(policy, scenes, ref=None) -> tuple[float, float]:
+    """(collision rate over all simulated agents and rollouts, mean k3 KL to ``ref`` per token)."""
+    scn = collate(scenes)
+    g = EVAL_ROLLOUTS
+    ro = RolloutEngine().rollout(policy.eval(), scn, "top_k", g, gen=torch.Generator().manual_seed(123), k=TOP_K)
+    terms = compute_rewards(ro.traj, rollout_valid_10hz(ro.token_valid), ro.scn, RewardConfig(), g)
+    rate = float(terms.collided.sum() / terms.mask.sum())
+    kl = float("nan")
+    if ref is not None:
+        with torch.no_grad():
+            scored, _ = score_tokens(ref.eval(), ro.inputs, future_inputs(ro), ro.tokens, g)
+        kl = float(k3_kl(ro.logp, scored.logp)[ro.token_valid].mean())
+    return rate, kl
+
+
+@pytest.mark.slow
+def test_grbo_lowers_the_rollout_collision_rate(tmp_path):
+    scenes = synthetic_scenes(4, seed=7, max_agents=10)
+    policy, vocab = tiny_policy(scenes)
+    losses = pretrain(policy, scenes, steps=60)
+    assert losses[-1] < 0.5 * losses[0]  # the imitation model did learn something
+    before, _ = evaluate(policy, scenes)
+    assert before > 0.1  # dense, interactive: the imitation model collides often
+
+    cfg = small_config(group_size=8, top_k=TOP_K, effective_batch=4, micro_batch=2, epochs=16, lr=1e-3,
+                       beta=0.1, grad_clip=1.0, freeze=None)
+    result = posttrain(cfg, (policy, vocab), tmp_path / "grbo", scenes=scenes, progress=False)
+    post, _, _ = load_policy(result.checkpoint)
+    after, kl = evaluate(post, scenes, ref=policy)
+    print(f"collision rate {before:.3f} -> {after:.3f} ({1 - after / before:+.1%} relative), KL {kl:.4f}")
+    assert after <= 0.7 * before
+    assert 0.0 < kl < KL_BOUND
