@@ -171,35 +171,50 @@ def main() -> None:
         return
     g = 8 if args.quick else 32
     t = str(args.threads)
-    runs = [_subprocess(["--agents", str(a), "--rollouts", str(g), "--mode", "cached", "--threads", t])
-            for a in (16, 64, 128)]
-    kv_cached = _subprocess(["--agents", "64", "--rollouts", "4", "--mode", "cached", "--threads", t])
-    kv_uncached = _subprocess(["--agents", "64", "--rollouts", "4", "--mode", "uncached", "--threads", t])
-    profile = _subprocess(["--agents", "64", "--rollouts", "8", "--mode", "profile", "--threads", t])
-    result = {
-        "model": "nano (random weights)", "torch_threads": args.threads, "load_average": os.getloadavg(),
-        "device": "cpu", "gpu": "none lent to this task", "catk_reference_agent_token_steps_per_s": CATK_RATE,
-        "rollout": runs,
-        "speedup_vs_catk": {r["agents"]: round(r["agent_token_steps_per_s"] / CATK_RATE, 2) for r in runs},
-        "kv_cache": {"cached_wall_s": kv_cached["wall_s"], "uncached_wall_s": kv_uncached["wall_s"],
-                     "speedup": round(kv_uncached["wall_s"] / kv_cached["wall_s"], 2),
-                     "setting": "64 agents, 4 rollouts, 16 steps; uncached = teacher-forced prefix each step"},
-        "time_share_64_agents": profile["time_share"],
+    result: dict = {
+        "model": "nano (random weights)", "torch_threads": args.threads, "device": "cpu",
+        "gpu": "none lent to this task", "catk_reference_agent_token_steps_per_s": CATK_RATE,
+        "rollout": [], "speedup_vs_catk": {},
     }
     out = Path(args.out)
+    for a in (16, 64, 128):  # results are written after every run (a killed run keeps its figures)
+        r = _subprocess(["--agents", str(a), "--rollouts", str(g), "--mode", "cached", "--threads", t])
+        r["load_average_after"] = os.getloadavg()[0]
+        result["rollout"].append(r)
+        result["speedup_vs_catk"][a] = round(r["agent_token_steps_per_s"] / CATK_RATE, 2)
+        _write(out, result)
+    kv_cached = _subprocess(["--agents", "64", "--rollouts", "2", "--mode", "cached", "--threads", t])
+    kv_uncached = _subprocess(["--agents", "64", "--rollouts", "2", "--mode", "uncached", "--threads", t])
+    result["kv_cache"] = {"cached_wall_s": kv_cached["wall_s"], "uncached_wall_s": kv_uncached["wall_s"],
+                          "cached_cpu_s": kv_cached["cpu_s"], "uncached_cpu_s": kv_uncached["cpu_s"],
+                          "speedup_wall": round(kv_uncached["wall_s"] / kv_cached["wall_s"], 2),
+                          "speedup_cpu": round(kv_uncached["cpu_s"] / kv_cached["cpu_s"], 2),
+                          "setting": "64 agents, 2 rollouts, 16 steps; uncached = teacher-forced prefix each step"}
+    _write(out, result)
+    profile = _subprocess(["--agents", "64", "--rollouts", "4", "--mode", "profile", "--threads", t])
+    result["time_share_64_agents"] = profile["time_share"]
+    _write(out, result)
+
+
+def _write(out: Path, result: dict) -> None:
     from grbo.fsutil import atomic_write_json, atomic_write_text
 
     atomic_write_json(out / "bench_rollout.json", result)
-    lines = ["# bench_rollout", "", f"nano, {args.threads} torch threads, load average {result['load_average']}", "",
-             "| agents | rollouts | wall s | cpu s | agent-token-steps/s | x CAT-K | peak RSS MB |", "|---|---|---|---|---|---|---|"]
-    for r in runs:
+    lines = ["# bench_rollout", "", f"nano, {result['torch_threads']} torch threads, CPU", "",
+             "| agents | rollouts | wall s | cpu s | agent-token-steps/s (wall) | per cpu-s | x CAT-K | "
+             "peak RSS MB | load avg |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in result["rollout"]:
         lines.append(f"| {r['agents']} | {r['rollouts']} | {r['wall_s']} | {r['cpu_s']} | "
-                     f"{r['agent_token_steps_per_s']} | {result['speedup_vs_catk'][r['agents']]} | {r['peak_rss_mb']} |")
-    kv = result["kv_cache"]
-    lines += ["", f"KV cache: {kv['cached_wall_s']} s cached vs {kv['uncached_wall_s']} s recomputed "
-              f"({kv['speedup']}x; {kv['setting']})", "", f"time shares (64 agents): {result['time_share_64_agents']}"]
+                     f"{r['agent_token_steps_per_s']} | {r['agent_token_steps_per_cpu_s']} | "
+                     f"{result['speedup_vs_catk'][r['agents']]} | {r['peak_rss_mb']} | {r['load_average_after']:.1f} |")
+    if "kv_cache" in result:
+        kv = result["kv_cache"]
+        lines += ["", f"KV cache: {kv['cached_wall_s']} s cached vs {kv['uncached_wall_s']} s recomputed "
+                  f"(wall {kv['speedup_wall']}x, cpu {kv['speedup_cpu']}x; {kv['setting']})"]
+    if "time_share_64_agents" in result:
+        lines += ["", f"CPU time shares (64 agents): {result['time_share_64_agents']}"]
     atomic_write_text(out / "bench_rollout.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    print("\n".join(lines), flush=True)
 
 
 if __name__ == "__main__":

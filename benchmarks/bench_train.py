@@ -82,7 +82,8 @@ def worker(args: argparse.Namespace) -> None:
     res = {"model": args.worker, "parameters": params, "scenes_per_s": statistics.median(rates),
            "scenes_per_s_all": rates,
            "peak_rss_gb": rss_gb, "wall_s": wall, "device": "cuda" if torch.cuda.is_available() else "cpu",
-           "threads": args.threads, "precision": args.precision}
+           "threads": args.threads, "precision": args.precision,
+           "load_average_1min_end": os.getloadavg()[0]}  # other processes on the machine skew CPU timings
     if torch.cuda.is_available():
         res["gpu"] = torch.cuda.get_device_name(0)
         res["peak_gpu_gb"] = torch.cuda.max_memory_allocated() / 2**30
@@ -144,6 +145,8 @@ def write(out: Path, results: list[dict], args: argparse.Namespace) -> None:
     for r in results:
         lines.append(f"| {r['model']} | {r.get('gpu', r['device'])} | {r['scenes_per_s']:.3f} | "
                      f"{r['peak_rss_gb']:.2f} | {r.get('peak_gpu_gb', float('nan')):.2f} |")
+    lines.append("load average at the end of each run: "
+                 + ", ".join(f"{r['model']} {r.get('load_average_1min_end', float('nan')):.1f}" for r in results))
     lines += ["", f"CAT-K reference (same CPU, nano): {CATK_NANO['scenes_per_s']} scenes/s, "
               f"{CATK_NANO['peak_gb']} GB peak."]
     if nano is not None:

@@ -72,3 +72,30 @@ def test_crop_keeps_agents_that_come_near_the_sdc():
     assert crop_agents(scn, 16.0).agents.object_id.tolist() == [[0, 2]]
     assert crop_agents(scn, 25.0).agents.object_id.tolist() == [[0, 1, 2]]
     assert crop_agents(scn, 16.0).agents.is_sdc.tolist() == [[True, False]]
+
+
+def test_cli_end_to_end_on_written_scenes(tmp_path, capsys):
+    import torch
+
+    from grbo.data.womd import write_scenarios
+    from grbo.model.checkpoint import save_checkpoint
+    from grbo.model.config import ModelConfig
+    from grbo.model.policy import SmartPolicy
+
+    torch.manual_seed(0)
+    vocab = grid_vocab()
+    cfg = ModelConfig.preset("nano", vocab_size=vocab.size, use_goal=True, hidden_dim=16, num_heads=2,
+                             head_dim=8, num_agent_layers=1, num_map_layers=1, num_freq_bands=4)
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", SmartPolicy(cfg, vocab), vocab)
+    data = tmp_path / "scenes.tfrecord"
+    write_scenarios(data, [four_way_scene("straight"), four_way_scene("right"),
+                           four_way_scene("straight", signalized=True, scenario_id="signal")])
+    out = tmp_path / "out"
+    rc = main(["plan", "--checkpoint", str(ckpt), "--data", str(data), "--strategy", "topk,hybrid",
+               "--n-warm", "1", "--n-topk", "1", "--seeds", "0", "--gif", "0", "--out", str(out)])
+    assert rc == 0 and "Hybrid Warm-K/Top-K" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    # the signalized copy is not an unprotected scene, so 2 scenes x 2 strategies
+    assert sorted((r["strategy"], r["scene_type"]) for r in summary["rows"]) == [
+        ("hybrid", "right_turn"), ("hybrid", "straight"), ("topk", "right_turn"), ("topk", "straight")]
+    assert json.loads((out / "scenes.json").read_text())["straight"] == ["four_way_straight"]

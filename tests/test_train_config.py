@@ -20,22 +20,42 @@ from grbo.train.config import (
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
+def _root(path: Path) -> Path:
+    """The first file of a ``base:`` chain (its name says which config class reads the chain)."""
+    import yaml
+
+    while isinstance(base := (yaml.safe_load(path.read_text()) or {}).get("base"), str):
+        path = path.parent / base
+    return path
+
+
 def _schema(path: Path) -> type:
-    """Which dataclass reads a YAML under configs/: by folder (model/) or file-name prefix."""
-    if path.parent.name == "model":
+    """Which dataclass reads a YAML under configs/: by folder (model/) or the root file's name."""
+    root = _root(path)
+    if root.parent.name == "model":
         return ModelConfig
-    if path.stem.startswith("pretrain"):
+    if root.stem.startswith("pretrain"):
         return PretrainConfig
-    if path.stem.startswith("posttrain"):
+    if root.stem.startswith("posttrain"):
         from grbo.train.posttrain_config import PosttrainConfig
 
         return PosttrainConfig
     raise AssertionError(f"{path}: no config class is known for this file; add it to _schema")
 
 
+def _load(path: Path) -> object:
+    cls = _schema(path)
+    try:
+        return load_config(cls, path)
+    except ConfigError as e:  # pipeline profiles leave the scenes to the caller
+        if cls is not PretrainConfig or "no training scenes" not in str(e):
+            raise
+        return load_config(cls, path, ["data.synthetic={num_scenes: 1}"])
+
+
 def test_every_yaml_under_configs_loads():
     files = sorted(CONFIGS.rglob("*.yaml"))
-    loaded = {p.name: load_config(_schema(p), p) for p in files}
+    loaded = {p.name: _load(p) for p in files}
     assert {"nano.yaml", "mini.yaml", "tiny.yaml", "pretrain_nano.yaml", "pretrain_mini.yaml",
             "pretrain_tiny.yaml", "pretrain_overfit4.yaml"} <= set(loaded)
     # the model YAMLs spell out exactly the presets

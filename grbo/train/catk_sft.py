@@ -106,7 +106,7 @@ class CatkMethod:
             logp_all = torch.log_softmax(logits.float(), -1)
             logp = logp_all.gather(-1, batch.tokens.clamp(min=0).unsqueeze(-1)).squeeze(-1)
             entropy = -(logp_all.exp() * logp_all).sum(-1)
-        stats = {"train/ce": float(ce.loss), "train/recovery_nll": float(ce.nll),
+        stats = {"train/ce": float(ce.loss.detach()), "train/recovery_nll": float(ce.nll),
                  "train/recovery_acc": float(ce.accuracy),
                  "train/kl": kl_to_reference(logp, batch.logp_ref, batch.mask),
                  "train/entropy_norm": entropy_norm(entropy, batch.mask, self.vocab_size)}

@@ -107,10 +107,11 @@ def freeze_modules(policy: torch.nn.Module, prefixes: tuple[str, ...]) -> int:
 
 def _lr_lambda(cfg: PosttrainConfig, total_steps: int) -> Callable[[int], float]:
     def f(step: int) -> float:
+        warm = min(1.0, (step + 1) / cfg.lr_warmup) if cfg.lr_warmup > 0 else 1.0
         if cfg.lr_schedule == "constant" or total_steps <= 1:
-            return 1.0
+            return warm
         progress = min(step, total_steps - 1) / (total_steps - 1)
-        return cfg.lr_final_ratio + (1 - cfg.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+        return warm * (cfg.lr_final_ratio + (1 - cfg.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
     return f
 
 
@@ -141,6 +142,7 @@ class _Run:
         subset_ids = [ids[i] for i in chosen]
         self.method = method_class(cfg.method)(cfg, self.policy, self.ref, self.vocab, RolloutEngine())
         prefixes = cfg.freeze if cfg.freeze is not None else self.method.default_freeze
+        self.policy.requires_grad_(True)
         freeze_modules(self.policy, tuple(prefixes))
         self.params = [p for p in self.policy.parameters() if p.requires_grad]
         self.opt = torch.optim.AdamW(self.params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -349,4 +351,6 @@ def _progress_line(run: _Run, row: dict[str, float]) -> str:
     keys = [("rollout/collision_rate", "coll"), ("rollout/reward_mean", "R"), ("train/kl", "kl"),
             ("train/clip_frac", "clip"), ("train/entropy_norm", "H"), ("train/loss", "loss")]
     parts = [f"{short}={row[k]:.4f}" for k, short in keys if k in row and math.isfinite(row[k])]
-    return f"[{run.cfg.method}] iteration {run.iteration}/{run.total_iterations} " + " ".join(parts)
+    secs = row.get("time/collect_s", 0.0) + row.get("time/update_s", 0.0)
+    return (f"[{run.cfg.method}] iteration {run.iteration}/{run.total_iterations} (step {run.step}, "
+            f"{secs:.1f} s) " + " ".join(parts))

@@ -95,6 +95,7 @@ class PosttrainConfig:
     lr: float = 5e-5
     lr_schedule: str = "cosine"  # "cosine" (to lr * lr_final_ratio) or "constant"
     lr_final_ratio: float = 0.05
+    lr_warmup: int = 0  # optimiser steps of linear warm-up (tames Adam's first, sign-like steps)
     weight_decay: float = 0.01
     grad_clip: float = 0.5  # max global grad norm; 0 = off
     freeze: tuple[str, ...] | None = None  # module-name prefixes to freeze; None = the method's default
@@ -112,7 +113,7 @@ class PosttrainConfig:
             ("eps_low", 0 <= self.eps_low < 1), ("eps_high", self.eps_high >= 0),
             ("epochs", self.epochs >= 1), ("effective_batch", self.effective_batch >= 1),
             ("micro_batch", self.micro_batch >= 1), ("ppo_epochs", self.ppo_epochs >= 1),
-            ("lr", self.lr > 0), ("lr_final_ratio", 0 <= self.lr_final_ratio <= 1),
+            ("lr", self.lr > 0), ("lr_final_ratio", 0 <= self.lr_final_ratio <= 1), ("lr_warmup", self.lr_warmup >= 0),
             ("weight_decay", self.weight_decay >= 0), ("grad_clip", self.grad_clip >= 0),
             ("log_every", self.log_every >= 1), ("ckpt_every", self.ckpt_every >= 1),
             ("label_smoothing", 0 <= self.label_smoothing < 1), ("max_iterations", self.max_iterations >= 0),
