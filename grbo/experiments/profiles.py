@@ -10,7 +10,10 @@ PROFILES: dict[str, Profile] = {
     # a minute-long end-to-end check of every stage (tests, CI)
     "smoke": Profile(
         name="smoke", train_scenes=6, val_scenes=3,
-        pretrain_overrides=("trainer.max_steps=6", "trainer.progress_bar=false", "model.preset=nano"),
+        pretrain_overrides=("trainer.max_steps=6", "trainer.progress_bar=false", "model.hidden_dim=16",
+                            "model.num_heads=2", "model.head_dim=8", "model.num_map_layers=1",
+                            "model.num_agent_layers=1", "model.num_freq_bands=4", "model.pl2a_max_neighbors=8",
+                            "model.a2a_max_neighbors=8", "model.pl2pl_max_neighbors=8"),
         posttrain_overrides={"grbo": ("data.subset=0.5", "max_iterations=1", "group_size=2"),
                              "catk": ("data.subset=0.5", "max_iterations=1")},
         methods=("grbo",), rollouts=2, safety_fraction=0.34),

@@ -57,10 +57,16 @@ def radius_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighb
 
 
 def gather_rows(values: Tensor, idx: Tensor) -> Tensor:
-    """values [B, N, C], idx [B, Q, n] -> [B, Q, n, C] (values[b, idx[b, q, j]])."""
+    """values [B, N, C], idx [B, Q, n] -> [B, Q, n, C] (values[b, idx[b, q, j]]).
+
+    One ``index_select`` of whole rows over the flattened [B*N, C] table (faster than ``gather``
+    with an index expanded over C)."""
     b, q, n = idx.shape
-    flat = idx.reshape(b, q * n, 1).expand(-1, -1, values.shape[-1])
-    return values.gather(1, flat).reshape(b, q, n, values.shape[-1])
+    n_keys, c = values.shape[1], values.shape[-1]
+    flat = idx.reshape(b, q * n)
+    if b > 1:
+        flat = flat + torch.arange(b, device=idx.device).unsqueeze(1) * n_keys
+    return values.reshape(b * n_keys, c).index_select(0, flat.reshape(-1)).reshape(b, q, n, c)
 
 
 def edge_features(src: Tensor, dst: Tensor) -> Tensor:
@@ -127,23 +133,27 @@ class GatedAttention(nn.Module):
         normalised by ``normalize_rel`` (or None), mask [..., n] -> [..., h]."""
         xd = self.norm_dst(x)
         hd, d = self.num_heads, self.head_dim
-        q = self.to_q(xd).unflatten(-1, (hd, d))  # [..., H, d]
-        score = (k.unflatten(-1, (hd, d)) * q.unsqueeze(-3)).sum(-1)  # [..., n, H]
+        lead, n = x.shape[:-1], k.shape[-2]
+        q = self.to_q(xd).reshape(-1, hd, d)  # [E, H, d], E queries
+        kf, vf = k.reshape(q.shape[0], n, -1), v.reshape(q.shape[0], n, -1)  # [E, n, inner]
+        score = torch.bmm(kf, _head_blocks(q))  # [E, n, H]: per-head q . k as one matmul
         if rel is not None:
             wk, bk, wv, bv = self._rel_weights()
+            relf = rel.reshape(q.shape[0], n, -1)  # [E, n, h]
             # q . (Wk r + bk) = (Wk^T q) . r + q . bk: per query, not per edge
-            q_rel = torch.einsum("...hd,hdc->...hc", q, wk)  # [..., H, h]
-            score = score + torch.matmul(rel, q_rel.transpose(-1, -2)) + (q * bk).sum(-1).unsqueeze(-2)
-        edge = mask.unsqueeze(-1)
+            q_rel = torch.einsum("ehd,hdc->ech", q, wk)  # [E, h, H]
+            score = torch.baddbmm(score + (q * bk).sum(-1).unsqueeze(-2), relf, q_rel)
+        edge = mask.reshape(q.shape[0], n, 1)
         score = score.masked_fill(~edge, torch.finfo(score.dtype).min) * self.scale
         att = torch.softmax(score, dim=-2) * edge.to(score.dtype)  # rows without edges -> 0
-        att = self.attn_drop(att)  # [..., n, H]
-        m = torch.einsum("...nh,...nhd->...hd", att, v.unflatten(-1, (hd, d)))
+        att = self.attn_drop(att).transpose(1, 2)  # [E, H, n]
+        # per-head weighted sum of values: the diagonal head blocks of att^T V
+        m = torch.bmm(att, vf).unflatten(-1, (hd, d)).diagonal(dim1=1, dim2=2).transpose(1, 2)  # [E, H, d]
         if rel is not None:
             # sum_e a_e (Wv r_e + bv) = Wv (sum_e a_e r_e) + bv sum_e a_e
-            r_sum = torch.matmul(att.transpose(-1, -2), rel)  # [..., H, h]
-            m = m + torch.einsum("...hc,hdc->...hd", r_sum, wv) + att.sum(-2).unsqueeze(-1) * bv
-        m = m.flatten(-2)  # [..., inner]
+            r_sum = torch.bmm(att, relf)  # [E, H, h]
+            m = m + torch.einsum("ehc,hdc->ehd", r_sum, wv) + att.sum(-1).unsqueeze(-1) * bv
+        m = m.reshape(*lead, hd * d)
         gate = torch.sigmoid(self.to_g(torch.cat([m, xd], -1)))
         m = m + gate * (self.to_s(xd) - m)
         x = x + self.post_norm(self.to_out(m))
@@ -158,6 +168,13 @@ class GatedAttention(nn.Module):
         wk, wv = self.to_k_rel.weight, self.to_v_rel.weight  # [inner, h]
         return ((wk * g).unflatten(0, shape), (wk @ b).unflatten(0, shape),
                 (wv * g).unflatten(0, shape), (wv @ b + self.to_v_rel.bias).unflatten(0, shape))
+
+
+def _head_blocks(q: Tensor) -> Tensor:
+    """Per-head queries q [E, H, d] as a block-diagonal [E, H*d, H] matrix (column j holds head
+    j's query in rows j*d .. j*d+d-1), so that keys [E, n, H*d] @ it = per-head dot products."""
+    e, hd, d = q.shape
+    return torch.diag_embed(q.transpose(1, 2)).permute(0, 2, 1, 3).reshape(e, hd * d, hd)
 
 
 def normalize_rel(rel: Tensor) -> Tensor:

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-_ROW_CHUNK = 1 << 16  # rows per chunk of the Fourier features
+_ROW_CHUNK = 4096  # rows per chunk of the Fourier features (measured best on CPU, 2k-8k)
 MLP_EMBED_WIDTH = 128  # first hidden width of MLPEmbedding, fixed even when h = 64 (as in CAT-K)
 
 
@@ -68,12 +68,18 @@ class FourierEmbedding(nn.Module):
     def forward(self, x: Tensor, categorical: list[Tensor] | None = None) -> Tensor:
         lead = x.shape[:-1]
         flat = x.reshape(-1, self.input_dim)  # [E, D]
-        # chunked over rows: the [E, D, 2F+1] features are the largest intermediate
-        parts = [self._components(flat[i:i + _ROW_CHUNK]) for i in range(0, flat.shape[0], _ROW_CHUNK)]
+        cats = [c.expand(*lead, self.hidden_dim).reshape(-1, self.hidden_dim) for c in categorical or ()]
+        # chunked over rows: small intermediates stay in cache and are recycled by the allocator
+        parts = [self._rows(flat[i:i + _ROW_CHUNK], [c[i:i + _ROW_CHUNK] for c in cats])
+                 for i in range(0, flat.shape[0], _ROW_CHUNK)]
         if not parts:  # no rows (e.g. no edges at all)
-            parts = [flat.new_zeros(0, self.hidden_dim)]
-        out = (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)
-        for c in categorical or ():
+            parts = [self.out(flat.new_zeros(0, self.hidden_dim))]
+        return (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)
+
+    def _rows(self, x: Tensor, cats: list[Tensor]) -> Tensor:
+        """x [E, D] (one chunk), cats [E, h] each -> [E, h]."""
+        out = self._components(x)
+        for c in cats:
             out = out + c
         return self.out(out)
 
@@ -82,17 +88,20 @@ class FourierEmbedding(nn.Module):
 
         One component at a time so that every operand is a contiguous [E, F] matrix: the first
         Linear is split into its cos, sin and raw-value columns (no concatenated features).
+        Out-of-place ops only, so that autocast can cast every matmul.
         """
         nf = self.freqs.weight.shape[1]
+        freqs = self.freqs.weight * (2 * math.pi)  # [D, F]
+        b2 = self.b2.sum(0)
         out = None
         for d in range(self.input_dim):
             xd = x[:, d:d + 1]  # [E, 1]
-            angle = xd * (2 * math.pi * self.freqs.weight[d])  # [E, F]
+            angle = xd * freqs[d]  # [E, F]
             w1 = self.w1[d]  # [2F+1, h]
-            hid = torch.addmm(self.b1[d], angle.cos(), w1[:nf])
-            hid = hid.addmm_(angle.sin(), w1[nf:2 * nf]).addmm_(xd, w1[2 * nf:])
-            hid = F.layer_norm(hid, (self.hidden_dim,), self.ln_weight[d], self.ln_bias[d]).relu()
-            out = torch.addmm(self.b2.sum(0), hid, self.w2[d]) if out is None else out.addmm_(hid, self.w2[d])
+            hid = torch.addmm(torch.addcmul(self.b1[d], xd, w1[2 * nf]), angle.cos(), w1[:nf])
+            hid = torch.addmm(hid, angle.sin(), w1[nf:2 * nf])
+            hid = F.layer_norm(hid, (self.hidden_dim,), self.ln_weight[d], self.ln_bias[d]).relu_()
+            out = torch.addmm(b2 if out is None else out, hid, self.w2[d])
         assert out is not None
         return out
 
