@@ -31,7 +31,7 @@ def worker(args: argparse.Namespace) -> None:
     sys.path.insert(0, args.root)
     import torch
 
-    torch.set_num_threads(args.threads)
+    torch.set_num_threads(int(args.threads))
     from grbo.data.scenario import collate
     from grbo.data.synth import generate
     from grbo.model.config import ModelConfig

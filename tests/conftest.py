@@ -21,11 +21,11 @@ def tiny_model_config(vocab_size: int = 64):
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory) -> Path:
-    """An untrained SmartPolicy with a tiny config and the first 64 tokens of the shipped vocabulary."""
+    """An untrained SmartPolicy with a tiny config and every 32nd token of the shipped vocabulary (64 spread over its range)."""
     from grbo.model.checkpoint import save_checkpoint
     from grbo.model.policy import SmartPolicy
     from grbo.tokens.vocab import MotionVocab
 
-    vocab = MotionVocab.from_traj(MotionVocab.default().traj[:, :64], {"subset_of": "default", "k": 64})
+    vocab = MotionVocab.from_traj(MotionVocab.default().traj[:, ::32], {"subset_of": "default", "stride": 32})
     torch.manual_seed(0)
     return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", SmartPolicy(tiny_model_config(64), vocab))

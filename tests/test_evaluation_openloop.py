@@ -49,3 +49,14 @@ def test_evaluate_names_a_missing_subset_scene(tiny_checkpoint, tmp_path, capsys
     lst.write_text("does_not_exist\n")
     assert _evaluate(tiny_checkpoint, tmp_path / "x", "--subset", str(lst)) == 2
     assert "does_not_exist" in capsys.readouterr().err
+
+
+def test_worker_processes_give_the_same_rows(tiny_checkpoint, tmp_path):
+    assert _evaluate(tiny_checkpoint, tmp_path / "one") == 0
+    assert _evaluate(tiny_checkpoint, tmp_path / "two", "--workers", "2") == 0
+    one = json.loads((tmp_path / "one" / "metrics.json").read_text())["per_scene"]
+    two = json.loads((tmp_path / "two" / "metrics.json").read_text())["per_scene"]
+    assert [r["scenario_id"] for r in one] == [r["scenario_id"] for r in two]
+    for a, b in zip(one, two):
+        assert a["realism_meta_metric"] == pytest.approx(b["realism_meta_metric"], abs=1e-6)
+        assert a["collision_rate"] == b["collision_rate"]

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from grbo.cli.cmd_export import export_rollouts, format_num_parameters
 from grbo.cli.main import main
@@ -58,32 +57,9 @@ META = SubmissionMetadata("someone@example.com", "grbo-test", "7M", authors=("A.
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> Path:
-    """An untrained SmartPolicy with a tiny config and the first 64 tokens of the shipped vocabulary."""
-    from grbo.model.checkpoint import save_checkpoint
-    from grbo.model.config import ModelConfig
-    from grbo.model.policy import SmartPolicy
-    from grbo.tokens.vocab import MotionVocab
-
-    vocab = MotionVocab.from_traj(MotionVocab.default().traj[:, :64], {"subset_of": "default", "k": 64})
-    cfg = ModelConfig(
-        vocab_size=64,
-        hidden_dim=16,
-        num_heads=2,
-        head_dim=8,
-        num_map_layers=1,
-        num_agent_layers=1,
-        num_freq_bands=4,
-        pl2pl_max_neighbors=8,
-        pl2a_max_neighbors=8,
-        a2a_max_neighbors=8,
-        pl2pl_radius=5.0,
-        pl2a_radius=10.0,
-        a2a_radius=10.0,
-        dropout=0.0,
-    )
-    torch.manual_seed(0)
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", SmartPolicy(cfg, vocab))
+def checkpoint(tiny_checkpoint) -> Path:
+    """The shared tiny untrained checkpoint (tests/conftest.py)."""
+    return tiny_checkpoint
 
 
 @pytest.fixture(scope="module")

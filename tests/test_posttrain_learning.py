@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _posttrain_helpers import pretrain, small_config, synthetic_scenes, tiny_policy
 
 from grbo.data.scenario import collate
 from grbo.model.checkpoint import load_policy
@@ -18,8 +19,6 @@ from grbo.train.posttrain_config import RewardConfig
 from grbo.train.rewards import compute_rewards
 from grbo.train.rl_losses import k3_kl
 from grbo.train.rollout_batch import future_inputs, rollout_valid_10hz, score_tokens
-
-from _posttrain_helpers import pretrain, small_config, synthetic_scenes, tiny_policy
 
 EVAL_ROLLOUTS = 16  # per scene, fixed generator seed
 TOP_K = 8

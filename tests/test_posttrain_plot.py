@@ -32,7 +32,8 @@ def test_beta_sweep_uses_evaluation_results_when_every_run_has_them(tmp_path):
     # without evaluation results: training proxies (mean of the last 5 logged collision rates, KL)
     runs.append(_run(tmp_path, "b1", 1.0, [0.4, 0.3, 0.2]))
     points, evaluated = beta_sweep_points([read_run(r) for r in runs])
-    assert not evaluated and points[2]["collision"] == pytest.approx(0.3) and points[2]["realism"] == pytest.approx(0.01)
+    assert not evaluated
+    assert points[2]["collision"] == pytest.approx(0.3) and points[2]["realism"] == pytest.approx(0.01)
     written = plot_runs(runs, tmp_path / "plots")
     names = sorted(p.name for p in written)
     assert names == ["beta_sweep.png", "overview.png", "rollout_collision_rate.png", "time_update_s.png",

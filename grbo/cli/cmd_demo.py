@@ -15,6 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "(tables.md, summary.json, training curves, a before/after rollout GIF). Resumable.")
     p.add_argument("--out", default="demo_out", help="output folder")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--workers", type=int, default=2, help="evaluation processes over scenes (CPU)")
     p.set_defaults(func=run)
 
 
@@ -24,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.time()
     out = Path(args.out)
-    res = Pipeline(get_profile("demo"), out, device=args.device).run()
+    res = Pipeline(get_profile("demo"), out, device=args.device, workers=args.workers).run()
     print(Path(res["tables"]).read_text())
     print(f"demo finished in {(time.time() - t0) / 60:.1f} min. Files:")
     for f in [res["tables"], res["summary"], *res["figures"], *res["gifs"]]:

@@ -33,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-scenes", type=int, default=None)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--workers", type=int, default=1, help="processes over scenes (CPU; one thread each)")
     p.add_argument("--name", default=None, help="row name in the table (default: checkpoint stem)")
     p.set_defaults(func=run)
 
@@ -55,7 +56,7 @@ def read_scene_list(path: str | Path) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     from grbo.data.dataset import load_scenarios
-    from grbo.evaluation.openloop import dist_rank, evaluate_policy, write_rank_rows
+    from grbo.evaluation.openloop import dist_rank, evaluate_checkpoint, write_rank_rows
     from grbo.evaluation.report import load_results, select_top_fraction, write_results
     from grbo.fsutil import atomic_write_json
     from grbo.model.checkpoint import load_policy
@@ -63,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     if args.rollouts < 1:
         raise GrboError(f"--rollouts {args.rollouts}: must be >= 1")
     baseline = load_results(args.baseline) if args.baseline else None
-    policy, _vocab, _meta = load_policy(args.checkpoint, device=args.device)
+    load_policy(args.checkpoint, device=args.device)  # fail early on a bad checkpoint
     scenes = load_scenarios(args.data)
     if args.subset:
         wanted = read_scene_list(args.subset)
@@ -79,9 +80,9 @@ def run(args: argparse.Namespace) -> int:
     rank, world = dist_rank()
     mine = scenes[rank::world]
     t0 = time.time()
-    rows = evaluate_policy(policy, mine, rollouts=args.rollouts, sampler=args.sampler,
-                           sampler_kw=_sampler_kw(args), seed=args.seed, config=args.config,
-                           device=args.device, progress=rank == 0, total=len(mine))
+    rows = evaluate_checkpoint(args.checkpoint, mine, workers=args.workers, device=args.device,
+                               progress=rank == 0, rollouts=args.rollouts, sampler=args.sampler,
+                               sampler_kw=_sampler_kw(args), seed=args.seed, config=args.config)
     out = Path(args.out)
     if world > 1:
         write_rank_rows(out, rank, rows)

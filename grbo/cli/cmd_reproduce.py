@@ -19,6 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="output folder (default results/<profile>)")
     p.add_argument("--real-data", default=None, help="real WOMD scenes to evaluate too (e.g. ../shared/data/womd)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--workers", type=int, default=2, help="evaluation processes over scenes (CPU)")
     p.set_defaults(func=run)
 
 
@@ -33,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
 
     prof = get_profile(args.profile)
     out = Path(args.out or f"results/{prof.name}")
-    res = Pipeline(prof, out, real_data=args.real_data, device=args.device).run()
+    res = Pipeline(prof, out, real_data=args.real_data, device=args.device, workers=args.workers).run()
     print(Path(res["tables"]).read_text())
     print(f"wrote {res['summary']}, {len(res['figures'])} figures, {len(res['gifs'])} GIFs under {out}")
     return 0

@@ -132,3 +132,49 @@ def gather_rank_results(out_dir: str | Path, world: int) -> list[dict[str, Any]]
         p = Path(out_dir) / f"per_scene.rank{r}.jsonl"
         rows += [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
     return sorted(rows, key=lambda r: r["scenario_id"])
+
+
+# ---- worker processes over scenes (CPU) ---------------------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(checkpoint: str, device: str, threads: int) -> None:
+    from grbo.model.checkpoint import load_policy
+
+    torch.set_num_threads(threads)
+    _WORKER["policy"] = load_policy(checkpoint, device=device)[0]
+    _WORKER["device"] = device
+
+
+def _worker_eval(job: tuple[dict[str, np.ndarray], dict[str, Any]]) -> dict[str, Any]:
+    arrays, kw = job
+    return evaluate_policy(_WORKER["policy"], [Scenario.from_numpy(arrays)], device=_WORKER["device"],
+                           progress=False, **kw)[0]
+
+
+def evaluate_checkpoint(checkpoint: str | Path, scenes: list[Scenario], *, workers: int = 1,
+                        device: str = "cpu", progress: bool = True, **kw: Any) -> list[dict[str, Any]]:
+    """``evaluate_policy`` of a checkpoint, with ``workers`` > 1 processes over scenes (one thread
+    each: on a few CPU cores this beats one process with several threads). Rows in scene order,
+    identical to a single-process run (per-scene seeds)."""
+    if workers <= 1 or len(scenes) <= 1:
+        from grbo.model.checkpoint import load_policy
+
+        policy = load_policy(checkpoint, device=device)[0]
+        return evaluate_policy(policy, scenes, device=device, progress=progress, total=len(scenes), **kw)
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    ctx = mp.get_context("spawn")
+    jobs = [(s.to("cpu").to_numpy(), kw) for s in scenes]
+    rows: list[dict[str, Any]] = []
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(str(checkpoint), device, 1)) as pool:
+        bar = tqdm(total=len(jobs), desc="eval", unit="scene", disable=not progress, dynamic_ncols=True)
+        for row in pool.imap(_worker_eval, jobs):
+            rows.append(row)
+            bar.update(1)
+            bar.set_postfix(coll=f"{np.mean([r['collision_rate'] for r in rows]):.3f}",
+                            rmm=f"{np.mean([r['realism_meta_metric'] for r in rows]):.4f}")
+        bar.close()
+    return rows

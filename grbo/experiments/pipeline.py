@@ -47,8 +47,9 @@ class Pipeline:
     """Runs stages of a profile into ``out``; each stage is skipped when its marker exists."""
 
     def __init__(self, profile: Profile, out: str | Path, real_data: str | None = None,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", workers: int = 1) -> None:
         self.p, self.out, self.real_data, self.device = profile, Path(out), real_data, device
+        self.workers = workers  # evaluation processes over scenes
         (self.out / "stages").mkdir(parents=True, exist_ok=True)
 
     # ---- stage bookkeeping ------------------------------------------------------------------
@@ -103,14 +104,13 @@ class Pipeline:
 
     def evaluate(self, method: str, checkpoint: str, split: str, data_path: str) -> dict[str, Any]:
         from grbo.data.dataset import load_scenarios
-        from grbo.evaluation.openloop import evaluate_policy
+        from grbo.evaluation.openloop import evaluate_checkpoint
         from grbo.evaluation.report import write_results
-        from grbo.model.checkpoint import load_policy
 
-        policy, _, _ = load_policy(checkpoint, device=self.device)
         scenes = load_scenarios(data_path)
-        rows = evaluate_policy(policy, scenes, rollouts=self.p.rollouts, sampler_kw={"k": self.p.eval_k,
-                               "temperature": 1.0}, seed=self.p.eval_seed, device=self.device, total=len(scenes))
+        rows = evaluate_checkpoint(checkpoint, scenes, workers=self.workers, device=self.device,
+                                   rollouts=self.p.rollouts, sampler_kw={"k": self.p.eval_k, "temperature": 1.0},
+                                   seed=self.p.eval_seed)
         out = self.out / "eval" / f"{method.replace('+', '_')}__{split}"
         meta = {"name": method, "checkpoint": checkpoint, "split": split, "rollouts": self.p.rollouts,
                 "k": self.p.eval_k, "seed": self.p.eval_seed}

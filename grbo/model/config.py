@@ -38,6 +38,11 @@ class ModelConfig:
     hist_drop_prob: float = 0.1  # training only: drop an (agent, slot) from the temporal graph
     use_goal: bool = False  # add an embedding of the agent's goal before the output head
     map_shape_points: int = 11  # points per map segment shape (MapTokens.shape [.., 11, 2])
+    # Speed option, off (0) by default: > 0 replaces the per-edge evaluation of the radius-bounded
+    # relative Fourier embeddings (map-map, map-agent, agent-agent; not temporal) by linear
+    # interpolation in tables of this many points per input component (``FourierTable``). An
+    # approximation: see benchmarks/results/bench_model_speed.md for the speed and logit error.
+    edge_table_size: int = 0
 
     def __post_init__(self) -> None:
         checks = {
@@ -52,6 +57,7 @@ class ModelConfig:
             "a2a_max_neighbors": self.a2a_max_neighbors >= 1,
             "dropout": 0.0 <= self.dropout < 1.0, "hist_drop_prob": 0.0 <= self.hist_drop_prob < 1.0,
             "map_shape_points": self.map_shape_points >= 2,
+            "edge_table_size": self.edge_table_size == 0 or self.edge_table_size >= 2,
         }
         for name, ok in checks.items():
             if not ok:

@@ -65,45 +65,80 @@ class FourierEmbedding(nn.Module):
         nn.init.ones_(self.ln_weight)
         nn.init.zeros_(self.ln_bias)
 
-    def forward(self, x: Tensor, categorical: list[Tensor] | None = None) -> Tensor:
+    def forward(self, x: Tensor, categorical: list[Tensor] | None = None,
+                table: FourierTable | None = None) -> Tensor:
+        """x [..., D], categorical [..., h] each (broadcastable) -> [..., h]. With ``table`` (from
+        ``tabulate``) the per-component MLPs are read off the table by linear interpolation
+        instead of being evaluated (an approximation, see ``ModelConfig.edge_table_size``)."""
         lead = x.shape[:-1]
         flat = x.reshape(-1, self.input_dim)  # [E, D]
         cats = [c.expand(*lead, self.hidden_dim).reshape(-1, self.hidden_dim) for c in categorical or ()]
         # chunked over rows: small intermediates stay in cache and are recycled by the allocator
-        parts = [self._rows(flat[i:i + _ROW_CHUNK], [c[i:i + _ROW_CHUNK] for c in cats])
+        parts = [self._rows(flat[i:i + _ROW_CHUNK], [c[i:i + _ROW_CHUNK] for c in cats], table)
                  for i in range(0, flat.shape[0], _ROW_CHUNK)]
         if not parts:  # no rows (e.g. no edges at all)
             parts = [self.out(flat.new_zeros(0, self.hidden_dim))]
         return (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)
 
-    def _rows(self, x: Tensor, cats: list[Tensor]) -> Tensor:
+    def _rows(self, x: Tensor, cats: list[Tensor], table: FourierTable | None) -> Tensor:
         """x [E, D] (one chunk), cats [E, h] each -> [E, h]."""
-        out = self._components(x)
+        out = self._components(x) if table is None else table.lookup(x) + self.b2.sum(0)
         for c in cats:
             out = out + c
         return self.out(out)
 
-    def _components(self, x: Tensor) -> Tensor:
-        """x [E, D] -> sum over components of the per-component MLPs, [E, h].
-
-        One component at a time so that every operand is a contiguous [E, F] matrix: the first
-        Linear is split into its cos, sin and raw-value columns (no concatenated features).
-        Out-of-place ops only, so that autocast can cast every matmul.
-        """
+    def _hidden(self, xd: Tensor, d: int) -> Tensor:
+        """Hidden layer of component d's MLP: xd [E, 1] -> ReLU(LN(Linear(features))) [E, h].
+        The first Linear is split into its cos, sin and raw-value columns (no concatenated
+        features); out-of-place ops only, so that autocast can cast every matmul."""
         nf = self.freqs.weight.shape[1]
-        freqs = self.freqs.weight * (2 * math.pi)  # [D, F]
-        b2 = self.b2.sum(0)
-        out = None
+        angle = xd * (self.freqs.weight[d] * (2 * math.pi))  # [E, F]
+        w1 = self.w1[d]  # [2F+1, h]
+        hid = torch.addmm(torch.addcmul(self.b1[d], xd, w1[2 * nf]), angle.cos(), w1[:nf])
+        hid = torch.addmm(hid, angle.sin(), w1[nf:2 * nf])
+        return F.layer_norm(hid, (self.hidden_dim,), self.ln_weight[d], self.ln_bias[d]).relu_()
+
+    def _components(self, x: Tensor) -> Tensor:
+        """x [E, D] -> sum over components of the per-component MLPs (incl. biases), [E, h]."""
+        out = self.b2.sum(0)
         for d in range(self.input_dim):
-            xd = x[:, d:d + 1]  # [E, 1]
-            angle = xd * freqs[d]  # [E, F]
-            w1 = self.w1[d]  # [2F+1, h]
-            hid = torch.addmm(torch.addcmul(self.b1[d], xd, w1[2 * nf]), angle.cos(), w1[:nf])
-            hid = torch.addmm(hid, angle.sin(), w1[nf:2 * nf])
-            hid = F.layer_norm(hid, (self.hidden_dim,), self.ln_weight[d], self.ln_bias[d]).relu_()
-            out = torch.addmm(b2 if out is None else out, hid, self.w2[d])
-        assert out is not None
+            out = torch.addmm(out, self._hidden(x[:, d:d + 1], d), self.w2[d])
         return out
+
+    def tabulate(self, lo: list[float], hi: list[float], size: int) -> FourierTable:
+        """Each component's MLP output (without its bias) on ``size`` evenly spaced points of
+        [lo_d, hi_d] (units of the inputs). Differentiable: gradients of lookups reach the
+        parameters through the table."""
+        if len(lo) != self.input_dim or len(hi) != self.input_dim or size < 2:
+            raise ValueError(f"tabulate: need {self.input_dim} ranges and size >= 2, got {lo}, {hi}, {size}")
+        w = self.w1
+        lo_t, hi_t = w.new_tensor(lo), w.new_tensor(hi)
+        grid = lo_t + (hi_t - lo_t) * torch.linspace(0, 1, size, device=w.device).unsqueeze(1)  # [size, D]
+        vals = torch.stack([self._hidden(grid[:, d:d + 1], d) @ self.w2[d] for d in range(self.input_dim)])
+        return FourierTable(vals, lo_t, hi_t)
+
+
+class FourierTable:
+    """Per-component values of a ``FourierEmbedding`` on a uniform grid, read by linear
+    interpolation. vals [D, S, h]; lo, hi [D] grid ends; inputs outside are clamped to them."""
+
+    def __init__(self, vals: Tensor, lo: Tensor, hi: Tensor) -> None:
+        d, s, h = vals.shape
+        self.size, self.lo, self.scale = s, lo, (s - 1) / (hi - lo)
+        # row i of a component holds [v_i, v_(i+1)]: one row gather per input component
+        pairs = torch.cat([vals, torch.cat([vals[:, 1:], vals[:, -1:]], 1)], -1)  # [D, S, 2h]
+        self.pairs = pairs.reshape(d * s, 2 * h)
+        self.offset = torch.arange(d, device=vals.device) * s
+
+    def lookup(self, x: Tensor) -> Tensor:
+        """x [E, D] -> sum over components of the interpolated values [E, h]."""
+        u = ((x - self.lo) * self.scale).clamp(0, self.size - 1)
+        i0 = u.floor().clamp(max=self.size - 2)
+        frac = (u - i0).unsqueeze(-1)  # [E, D, 1]
+        rows = self.pairs.index_select(0, (i0.long() + self.offset).reshape(-1))
+        v = rows.reshape(*x.shape, -1)  # [E, D, 2h]
+        h = v.shape[-1] // 2
+        return torch.lerp(v[..., :h], v[..., h:], frac.to(v.dtype)).sum(1)
 
 
 def init_weights(module: nn.Module) -> None:

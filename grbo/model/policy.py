@@ -15,6 +15,7 @@ S map segments, K tokens, h hidden width, n neighbours per query.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,7 +34,7 @@ from grbo.model.attention import (
     relative_pose_features,
 )
 from grbo.model.config import ModelConfig
-from grbo.model.embed import FourierEmbedding, MLPEmbedding, MLPLayer, init_weights
+from grbo.model.embed import FourierEmbedding, FourierTable, MLPEmbedding, MLPLayer, init_weights
 from grbo.model.inputs import PolicyInputs
 
 NUM_POINT_TYPES, NUM_POLYGON_CLASSES, NUM_LIGHT_CLASSES = 10, 4, 5
@@ -68,6 +69,7 @@ class DecodeCache:
     k_t: list[Tensor]  # per layer [N, A, 18, inner]
     v_t: list[Tensor]
     t: int = 0  # next slot to process
+    tables: dict[str, FourierTable] | None = None  # edge-embedding tables (cfg.edge_table_size > 0)
 
 
 class SmartPolicy(nn.Module):
@@ -135,7 +137,7 @@ class SmartPolicy(nn.Module):
         pose = torch.cat([xy, heading.unsqueeze(-1)], -1)
         src = gather_rows(pose, idx)  # [B, S, n, 3]
         feat = edge_features(src, pose.unsqueeze(2))
-        rel = self._edge_embedding(self.map_rel_emb, feat, mask)
+        rel = self._edge_embedding(self.map_rel_emb, feat, mask, self._edge_table("map"))
         for layer in self.map_layers:
             k, v = layer.project_source(x)
             x = layer(x, gather_rows(k, idx), gather_rows(v, idx), rel, mask)
@@ -167,7 +169,8 @@ class SmartPolicy(nn.Module):
             k, v = self.t_layers[layer_i].project_source(xs)
             return k[:, :, src], v[:, :, src]
 
-        x = self._decode(x, inp.pose, inp.valid, t_edges, temporal_kv, map_enc, group_size)
+        x = self._decode(x, inp.pose, inp.valid, t_edges, temporal_kv, map_enc, group_size,
+                         {"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")})
         return self._logits(x, inp.pose, inp.goal.unsqueeze(2), inp.goal_valid.unsqueeze(2))
 
     # ---- incremental -------------------------------------------------------------------------
@@ -188,7 +191,8 @@ class SmartPolicy(nn.Module):
             pose=inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, 3),
             keep=torch.zeros(n, a, NUM_TOKEN_SLOTS, dtype=torch.bool, device=dev),
             k_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)],
-            v_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)])
+            v_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)],
+            tables={"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")})
         # the history is the same for all G rollouts of a scene: decode it once, then copy
         logits = inp.pose.new_zeros(0)
         for s in range(NUM_HISTORY_SLOTS):
@@ -217,7 +221,8 @@ class SmartPolicy(nn.Module):
             cache.v_t[layer_i][:, :, t] = v[:, :, 0]
             return cache.k_t[layer_i][:, :, src], cache.v_t[layer_i][:, :, src]
 
-        x = self._decode(x, pose_d, valid_d, t_edges, temporal_kv, cache.map_enc, cache.group_size)
+        x = self._decode(x, pose_d, valid_d, t_edges, temporal_kv, cache.map_enc, cache.group_size,
+                         cache.tables or {})
         cache.t = t + 1
         return self._logits(x, pose_d, cache.goal.unsqueeze(2), cache.goal_valid.unsqueeze(2)).squeeze(2)
 
@@ -263,20 +268,33 @@ class SmartPolicy(nn.Module):
         gap = (-offs).to(feat.dtype).expand(feat.shape[:-1]).unsqueeze(-1)
         return src, mask, torch.cat([feat, gap], -1)
 
+    def _edge_table(self, name: str) -> FourierTable | None:
+        """Lookup table of a radius-bounded edge embedding ("map", "pl2a", "a2a") over its input
+        ranges (distance [0, radius] m, angles [-pi, pi]), or None when cfg.edge_table_size is 0."""
+        c = self.cfg
+        if c.edge_table_size <= 0:
+            return None
+        emb, radius = {"map": (self.map_rel_emb, c.pl2pl_radius), "pl2a": (self.pl2a_rel_emb, c.pl2a_radius),
+                       "a2a": (self.a2a_rel_emb, c.a2a_radius)}[name]
+        return emb.tabulate([0.0, -math.pi, -math.pi], [radius, math.pi, math.pi], c.edge_table_size)
+
     @staticmethod
-    def _edge_embedding(emb: FourierEmbedding, feat: Tensor, mask: Tensor) -> Tensor:
+    def _edge_embedding(emb: FourierEmbedding, feat: Tensor, mask: Tensor,
+                        table: FourierTable | None = None) -> Tensor:
         """Normalised relative embedding of edges: feat [..., n, D], mask [..., n] -> [..., n, h].
         Where most neighbour slots are padding, only the real edges are embedded (zeros elsewhere)."""
         if mask.numel() and float(mask.float().mean()) < _COMPACT_BELOW:
-            rel = normalize_rel(emb(feat[mask]))
+            rel = normalize_rel(emb(feat[mask], table=table))
             return rel.new_zeros(*mask.shape, rel.shape[-1]).index_put((mask,), rel)
-        return normalize_rel(emb(feat))
+        return normalize_rel(emb(feat, table=table))
 
     def _decode(self, x: Tensor, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor],
-                temporal_kv: Any, map_enc: MapEncoding, group_size: int) -> Tensor:
+                temporal_kv: Any, map_enc: MapEncoding, group_size: int,
+                tables: dict[str, FourierTable | None]) -> Tensor:
         """All agent layers. x [R, A, T, h], pose [R, A, T, 3], valid [R, A, T], R = B*G rows
         (rows of one scene contiguous). ``temporal_kv(layer, x, src)`` gives gathered temporal
-        keys/values [R, A, T, span, inner]. -> [R, A, T, h]."""
+        keys/values [R, A, T, span, inner]; ``tables`` optional "pl2a" / "a2a" edge tables.
+        -> [R, A, T, h]."""
         c = self.cfg
         r, a, t, h = x.shape
         b = r // group_size
@@ -295,8 +313,8 @@ class SmartPolicy(nn.Module):
         a_feat = edge_features(src, a_pose.unsqueeze(-2))
         t_src, t_mask, t_feat = t_edges
         t_rel = self._edge_embedding(self.t_rel_emb, t_feat, t_mask)
-        m_rel = self._edge_embedding(self.pl2a_rel_emb, m_feat, m_mask)
-        a_rel = self._edge_embedding(self.a2a_rel_emb, a_feat, a_mask)
+        m_rel = self._edge_embedding(self.pl2a_rel_emb, m_feat, m_mask, tables.get("pl2a"))
+        a_rel = self._edge_embedding(self.a2a_rel_emb, a_feat, a_mask, tables.get("a2a"))
         for i in range(c.num_agent_layers):
             k, v = temporal_kv(i, x, t_src)
             x = self.t_layers[i](x, k, v, t_rel, t_mask)
@@ -325,7 +343,7 @@ def _expand_cache(cache: DecodeCache, g: int) -> DecodeCache:
         map_enc=cache.map_enc, group_size=cache.group_size * g, table=cache.table, ttype=rep(cache.ttype),
         agent_cat=rep(cache.agent_cat), goal=rep(cache.goal), goal_valid=rep(cache.goal_valid),
         pose=rep(cache.pose), keep=rep(cache.keep), k_t=[rep(k) for k in cache.k_t],
-        v_t=[rep(v) for v in cache.v_t], t=cache.t)
+        v_t=[rep(v) for v in cache.v_t], t=cache.t, tables=cache.tables)
 
 
 def _prev_pose(pose: Tensor) -> Tensor:

@@ -1,0 +1,100 @@
+"""Speed-related model paths: bf16 autocast, the FourierEmbedding lookup table (opt-in
+``ModelConfig.edge_table_size``) and the attention / gather rewrites against direct formulas."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from model_fixtures import small_config, synthetic_inputs, tiny_vocab
+
+from grbo.model.attention import GatedAttention, gather_rows
+from grbo.model.embed import FourierEmbedding
+from grbo.model.policy import SmartPolicy
+
+
+def test_bf16_autocast_forward_and_backward_run():
+    vocab = tiny_vocab()
+    torch.manual_seed(0)
+    policy = SmartPolicy(small_config(), vocab)
+    inp = synthetic_inputs(vocab, num_scenes=2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        logits = policy(inp)
+    logits.float().logsumexp(-1).mean().backward()
+    assert logits.dtype == torch.bfloat16 and torch.isfinite(logits.float()).all()
+    assert policy.pl2a_rel_emb.w1.grad is not None and policy.pl2a_rel_emb.w1.grad.abs().sum() > 0
+    ref = policy.eval()(inp)
+    assert (logits.float() - ref).abs().max() < 0.1 * ref.abs().max()
+
+
+def test_component_mlps_match_the_concatenated_feature_formula():
+    torch.manual_seed(0)
+    emb = FourierEmbedding(3, 16, 8)
+    with torch.no_grad():
+        emb.freqs.weight.normal_()
+        emb.b1.normal_()
+        emb.b2.normal_()
+    x = torch.randn(10_000, 3) * 4  # more rows than one chunk
+    out = emb(x)
+    ang = x.unsqueeze(-1) * emb.freqs.weight * 2 * math.pi  # [E, D, F]
+    feat = torch.cat([ang.cos(), ang.sin(), x.unsqueeze(-1)], -1)  # [E, D, 2F+1]
+    hid = torch.einsum("edn,dnh->edh", feat, emb.w1) + emb.b1
+    hid = torch.nn.functional.layer_norm(hid, (16,)) * emb.ln_weight + emb.ln_bias
+    ref = emb.out((torch.einsum("edh,dhk->edk", hid.relu(), emb.w2) + emb.b2).sum(1))
+    assert (out - ref).abs().max() < 1e-4
+
+
+def test_lookup_table_approximates_the_embedding_and_is_exact_on_grid_points():
+    torch.manual_seed(0)
+    emb = FourierEmbedding(3, 16, 8)
+    table = emb.tabulate([0.0, -math.pi, -math.pi], [20.0, math.pi, math.pi], 2001)
+    grid = torch.stack([torch.linspace(0, 20, 2001), torch.linspace(-math.pi, math.pi, 2001),
+                        torch.linspace(-math.pi, math.pi, 2001)], -1)
+    assert (emb(grid, table=table) - emb(grid)).abs().max() < 1e-5
+    x = torch.rand(5000, 3) * torch.tensor([20.0, 2 * math.pi, 2 * math.pi]) - torch.tensor([0, math.pi, math.pi])
+    err = (emb(x, table=table) - emb(x)).abs().max()
+    assert 0 < err < 1e-3
+
+
+def test_edge_table_option_changes_logits_only_slightly_and_keeps_cache_equal_to_forward():
+    vocab = tiny_vocab()
+    torch.manual_seed(0)
+    exact = SmartPolicy(small_config(), vocab).eval()
+    approx = SmartPolicy(small_config(edge_table_size=2048), vocab).eval()
+    approx.load_state_dict(exact.state_dict())
+    inp = synthetic_inputs(vocab, num_scenes=1, num_agents=5)
+    with torch.no_grad():
+        a, b = exact(inp), approx(inp)
+        step, _ = approx.begin(inp)
+    assert 0 < (a - b).abs().max() < 1e-3
+    assert (step - b[:, :, 1]).abs().max() < 1e-5
+
+
+def test_attention_matches_per_edge_keys_and_values():
+    torch.manual_seed(0)
+    layer = GatedAttention(16, 4, 4, 0.0, bipartite=True)
+    x, k, v = torch.randn(2, 5, 16), torch.randn(2, 5, 7, 16), torch.randn(2, 5, 7, 16)
+    rel = torch.nn.functional.layer_norm(torch.randn(2, 5, 7, 16), (16,))
+    mask = torch.rand(2, 5, 7) > 0.3
+    mask[0, 0] = False  # a query without edges
+    out = layer(x, k, v, rel, mask)
+    # direct formula: keys/values with the projected relative term added per edge
+    xd = layer.norm_dst(x)
+    q = layer.to_q(xd).unflatten(-1, (4, 4))
+    rn = layer.norm_rel(rel)
+    kk = (k + layer.to_k_rel(rn)).unflatten(-1, (4, 4))
+    vv = (v + layer.to_v_rel(rn)).unflatten(-1, (4, 4))
+    score = (kk * q.unsqueeze(-3)).sum(-1).masked_fill(~mask.unsqueeze(-1), -1e30) * layer.scale
+    att = score.softmax(-2) * mask.unsqueeze(-1)
+    m = torch.einsum("...nh,...nhd->...hd", att, vv).flatten(-2)
+    gate = torch.sigmoid(layer.to_g(torch.cat([m, xd], -1)))
+    m = m + gate * (layer.to_s(xd) - m)
+    y = x + layer.post_norm(layer.to_out(m))
+    ref = y + layer.ff_post_norm(layer.ff(layer.ff_pre_norm(y)))
+    assert (out - ref).abs().max() < 1e-5
+
+
+def test_gather_rows_matches_indexing():
+    values, idx = torch.randn(3, 9, 4), torch.randint(0, 9, (3, 5, 2))
+    ref = torch.stack([values[b][idx[b]] for b in range(3)])
+    assert torch.equal(gather_rows(values, idx), ref)
