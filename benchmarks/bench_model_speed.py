@@ -4,12 +4,15 @@ synthetic scene ``grbo.data.synth.generate(1, 7)``) and a teacher-forced forward
 intra-op threads.
 
     .venv/bin/python benchmarks/bench_model_speed.py --out benchmarks/results [--baseline DIR]
+        [--threads 1,2] [--table 1024] [--passive] [--tag _2threads]
 
 ``--baseline DIR`` names a directory holding an older copy of the ``grbo`` package (e.g. a copy
 of the tree before an optimisation): every measurement is then run for it too, side by side in
 the same invocation, and the logits of both versions on the same weights are compared. Each
 (version, threads) pair runs in a fresh subprocess. The machine load (``os.getloadavg``) is
-recorded, since other jobs on a shared CPU change the numbers.
+recorded, since other jobs on a shared CPU change the numbers. ``--table N`` adds a run with
+``ModelConfig.edge_table_size=N``; ``--passive`` one with ``OMP_WAIT_POLICY=PASSIVE`` (idle
+OpenMP threads sleep rather than spin: on a loaded CPU, spinning threads cost several times over).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ def worker(args: argparse.Namespace) -> None:
     import torch
 
     torch.set_num_threads(int(args.threads))
+    import grbo
     from grbo.data.scenario import collate
     from grbo.data.synth import generate
     from grbo.model.config import ModelConfig
@@ -40,12 +44,11 @@ def worker(args: argparse.Namespace) -> None:
     from grbo.tokens.vocab import MotionVocab
     from grbo.train.losses import next_token_loss
 
-    import grbo
-
     assert str(Path(grbo.__file__).resolve()).startswith(str(Path(args.root).resolve())), grbo.__file__
     torch.manual_seed(0)
     vocab = MotionVocab.default()
-    policy = SmartPolicy(ModelConfig.preset("nano", vocab_size=vocab.size), vocab)
+    extra = {"edge_table_size": args.table} if args.table else {}
+    policy = SmartPolicy(ModelConfig.preset("nano", vocab_size=vocab.size, **extra), vocab)
     res: dict = {"threads": torch.get_num_threads(), "root": args.root}
     scn = next(iter(generate(1, 7)))
     batch = collate(list(generate(4, 7)))
@@ -81,10 +84,12 @@ def worker(args: argparse.Namespace) -> None:
     print("RESULT " + json.dumps(res))
 
 
-def run_one(root: str, threads: int, repeats: int, logits: Path) -> dict:
+def run_one(root: str, threads: int, repeats: int, logits: Path, table: int = 0, passive: bool = False) -> dict:
     cmd = [sys.executable, __file__, "--worker", "--root", root, "--threads", str(threads),
-           "--repeats", str(repeats), "--logits", str(logits)]
+           "--repeats", str(repeats), "--logits", str(logits), "--table", str(table)]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    if passive:  # idle OpenMP threads sleep instead of spinning (helps on a shared, loaded CPU)
+        env["OMP_WAIT_POLICY"] = "PASSIVE"
     load0 = os.getloadavg()[0]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if proc.returncode != 0:
@@ -101,39 +106,47 @@ def main() -> None:
     p.add_argument("--baseline", help="directory with an older copy of the grbo package")
     p.add_argument("--threads", default="1,2")
     p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--table", type=int, default=0, help="also run current with this edge_table_size")
+    p.add_argument("--passive", action="store_true", help="also run current with OMP_WAIT_POLICY=PASSIVE")
+    p.add_argument("--tag", default="", help="suffix of the result file names")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--root", default=str(REPO), help=argparse.SUPPRESS)
     p.add_argument("--logits", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
         return worker(args)
-    versions = {"current": str(REPO)}
+    versions = {"current": (str(REPO), 0, False)}
     if args.baseline:
-        versions = {"baseline": args.baseline, **versions}
-    rows = []
+        versions = {"baseline": (args.baseline, 0, False), **versions}
+    if args.table:
+        versions[f"current, edge_table_size={args.table}"] = (str(REPO), args.table, False)
+    if args.passive:
+        versions["current, OMP_WAIT_POLICY=PASSIVE"] = (str(REPO), 0, True)
+    rows, diff = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for threads in [int(t) for t in args.threads.split(",")]:
-            for name, root in versions.items():
-                res = run_one(root, threads, args.repeats, Path(tmp) / f"{name}.pt")
+            for i, (name, (root, table, passive)) in enumerate(versions.items()):
+                res = run_one(root, threads, args.repeats, Path(tmp) / f"{i}.pt", table, passive)
                 res["version"] = name
                 rows.append(res)
                 print(json.dumps(res), flush=True)
-        diff = None
-        if args.baseline:
-            import torch
+        import torch
 
-            a, b = torch.load(Path(tmp) / "baseline.pt"), torch.load(Path(tmp) / "current.pt")
-            diff = float((a - b).abs().max())
-    write(args.out, rows, diff)
+        names = list(versions)
+        for i, name in enumerate(names):
+            if name != "current":
+                a, b = torch.load(Path(tmp) / f"{i}.pt"), torch.load(Path(tmp) / f"{names.index('current')}.pt")
+                diff[name] = float((a - b).abs().max())
+    write(args.out, rows, diff, args.tag)
 
 
-def write(out: Path, rows: list[dict], diff: float | None) -> None:
+def write(out: Path, rows: list[dict], diff: dict[str, float], tag: str = "") -> None:
     sys.path.insert(0, str(REPO))
     from grbo.fsutil import atomic_write_text
 
     out.mkdir(parents=True, exist_ok=True)
-    payload = {"rows": rows, "max_abs_logit_diff_vs_baseline": diff}
-    atomic_write_text(out / "bench_model_speed.json", json.dumps(payload, indent=2))
+    payload = {"rows": rows, "max_abs_logit_diff_vs_current": diff}
+    atomic_write_text(out / f"bench_model_speed{tag}.json", json.dumps(payload, indent=2))
     lines = ["# SmartPolicy speed (nano, random weights)", "",
              "Rollout: 32 rollouts x 16 steps, top-k 48, `generate(1, 7)`; fwd+bwd: teacher-forced "
              "NTP loss of `generate(4, 7)`. Load average = 1-min load before/after each run (2-core CPU).", "",
@@ -147,11 +160,12 @@ def write(out: Path, rows: list[dict], diff: float | None) -> None:
     for t in sorted({r["threads"] for r in rows}):
         if ("baseline", t) in by and ("current", t) in by:
             b, c = by[("baseline", t)], by[("current", t)]
-            lines.append(f"\n{t} thread(s): rollout x{b['rollout_s'] / c['rollout_s']:.1f}, "
-                         f"fwd+bwd x{b['fwd_bwd_s'] / c['fwd_bwd_s']:.1f}")
-    if diff is not None:
-        lines.append(f"\nMax |logit difference| baseline vs current (same weights, eval): {diff:.2e}")
-    atomic_write_text(out / "bench_model_speed.md", "\n".join(lines) + "\n")
+            lines.append(f"\n{t} thread(s), baseline / current: rollout x{b['rollout_s'] / c['rollout_s']:.2f}, "
+                         f"fwd+bwd x{b['fwd_bwd_s'] / c['fwd_bwd_s']:.2f}")
+    lines.append("\nMax |logit difference| vs current (same seeded weights, eval, first 256 logits of "
+                 "`generate(4, 7)` teacher-forced):")
+    lines += [f"- {name}: {d:.2e}" for name, d in diff.items()]
+    atomic_write_text(out / f"bench_model_speed{tag}.md", "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -50,12 +50,12 @@ def test_grbo_lowers_the_rollout_collision_rate(tmp_path):
     assert before > 0.1  # dense, interactive: the imitation model collides often
 
     # paper defaults (G = 8, beta = 0.1, eps 0.2 / 0.4, no std normalisation); 3 PPO epochs per batch
-    # of rollouts so that 12 iterations suffice on a CPU; all parameters trainable (tiny model)
-    cfg = small_config(group_size=8, top_k=TOP_K, effective_batch=4, micro_batch=2, epochs=12, ppo_epochs=3,
-                       lr=1e-3, beta=0.1, grad_clip=1.0, freeze=())
+    # of rollouts and lr 2e-3 so that 16 iterations suffice on a CPU; all parameters trainable
+    cfg = small_config(group_size=8, top_k=TOP_K, effective_batch=4, micro_batch=2, epochs=16, ppo_epochs=3,
+                       lr=2e-3, beta=0.1, grad_clip=1.0, freeze=())
     result = posttrain(cfg, (policy, vocab), tmp_path / "grbo", scenes=scenes, progress=False)
     post, _, _ = load_policy(result.checkpoint)
     after, kl = evaluate(post, scenes, ref=policy)
-    print(f"collision rate {before:.3f} -> {after:.3f} ({1 - after / before:+.1%} relative), KL {kl:.4f}")
+    print(f"collision rate {before:.3f} -> {after:.3f} ({after / before - 1:+.1%} relative), KL {kl:.4f}")
     assert after <= 0.7 * before
     assert 0.0 < kl < KL_BOUND

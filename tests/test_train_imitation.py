@@ -4,6 +4,7 @@ the CLI with TFRecords and validation, the LR schedule."""
 from __future__ import annotations
 
 import csv
+import math
 import json
 from pathlib import Path
 
@@ -116,8 +117,6 @@ def test_cli_trains_from_tfrecords_with_validation_and_exports(vocab_path, tmp_p
     assert list((out / "tensorboard").glob("version_0/events.out.tfevents.*"))
 
 
-@pytest.mark.xfail(reason="grbo/model/embed.py FourierEmbedding uses in-place addmm_ that autocast does not "
-                          "cast (BFloat16 vs Float); passes once the model is autocast-safe", strict=False)
 def test_bf16_mixed_precision_trains(vocab_path, tmp_path):
     res = run_pretrain(make_cfg(vocab_path, tmp_path / "bf16", *MICRO, "trainer.max_steps=2",
                                 "trainer.precision=bf16"))
