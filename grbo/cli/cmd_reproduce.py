@@ -25,9 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.profile == "closed-loop":
-        from grbo.plan.study import reproduce_closed_loop
+        from grbo.experiments.closed_loop import reproduce_closed_loop
 
-        reproduce_closed_loop(Path(args.out or "results/closed_loop"), real_data=args.real_data)
+        out = Path(args.out or "results/closed_loop")
+        reproduce_closed_loop(out, real_data=args.real_data, device=args.device)
+        print((out / "table.md").read_text())
         return 0
     from grbo.experiments.pipeline import Pipeline
     from grbo.experiments.profiles import get_profile

@@ -1,0 +1,42 @@
+"""``grbo reproduce --profile closed-loop``: pre-train a goal-conditioned nano on synthetic scenes,
+then compare Top-K with hybrid Warm-K/Top-K receding-horizon planning (method.md, section 5) on
+unprotected straight and right-turn scenes. Resumable per stage, like the open-loop pipeline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from grbo.experiments.pipeline import Pipeline, Profile, _config_path
+
+CLOSED_LOOP = Profile(name="closed-loop", train_scenes=64, val_scenes=0,
+                      pretrain_overrides=("trainer.max_steps=1500",), methods=())
+
+
+def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: str = "cpu",
+                          synthetic_per_type: int = 4, synthetic_seed: int = 100, seeds: tuple[int, ...] = (0, 1, 2),
+                          crop_radius: float | None = 30.0) -> dict[str, Any]:
+    """Run (or resume) the closed-loop study into ``out``; returns the study summary."""
+    pipe = Pipeline(CLOSED_LOOP, out, device=device)
+
+    def pretrain() -> dict[str, Any]:
+        from grbo.train.config import PretrainConfig, load_config
+        from grbo.train.loop import run_pretrain
+
+        run = out / "runs" / "goal"
+        cfg = load_config(PretrainConfig, _config_path("configs/experiment/pretrain_goal_synth.yaml"),
+                          [f"trainer.out_dir={run}", f"data.synthetic.num_scenes={CLOSED_LOOP.train_scenes}",
+                           *CLOSED_LOOP.pretrain_overrides])
+        res = run_pretrain(cfg, resume=(run / "checkpoints" / "last.ckpt").exists())
+        return {"checkpoint": str(res.policy_path), "steps": res.global_step}
+
+    def study(checkpoint: str) -> dict[str, Any]:
+        from grbo.plan.study import StudyConfig, run_closed_loop_study
+
+        summary = run_closed_loop_study(checkpoint, data=real_data, synthetic=synthetic_per_type,
+                                        synthetic_seed=synthetic_seed, out_dir=out, device=device,
+                                        cfg=StudyConfig(seeds=seeds, crop_radius=crop_radius))
+        return {"summary": str(out / "summary.json"), "rows": len(summary.get("rows", []))}
+
+    ckpt = pipe.stage("pretrain_goal", pretrain)["checkpoint"]
+    return pipe.stage("closed_loop_study", lambda: study(ckpt))
