@@ -14,10 +14,14 @@ CLOSED_LOOP = Profile(name="closed-loop", train_scenes=64, val_scenes=0,
 
 
 def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: str = "cpu",
-                          synthetic_per_type: int = 4, synthetic_seed: int = 100, seeds: tuple[int, ...] = (0, 1, 2),
-                          crop_radius: float | None = 30.0) -> dict[str, Any]:
-    """Run (or resume) the closed-loop study into ``out``; returns the study summary."""
-    pipe = Pipeline(CLOSED_LOOP, out, device=device)
+                          synthetic_per_type: int = 4, synthetic_seed: int = 100, study_cfg: Any = None,
+                          profile: Profile = CLOSED_LOOP) -> dict[str, Any]:
+    """Run (or resume) the closed-loop study into ``out``; returns the stage record. Defaults:
+    3 seeds, agents cropped to 30 m around the ego (CPU time), the paper's Top-K vs hybrid."""
+    from grbo.plan.study import StudyConfig
+
+    cfg = study_cfg if study_cfg is not None else StudyConfig(seeds=(0, 1, 2), crop_radius=30.0)
+    pipe = Pipeline(profile, out, device=device)
 
     def pretrain() -> dict[str, Any]:
         from grbo.train.config import PretrainConfig, load_config
@@ -25,17 +29,16 @@ def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: st
 
         run = out / "runs" / "goal"
         cfg = load_config(PretrainConfig, _config_path("configs/experiment/pretrain_goal_synth.yaml"),
-                          [f"trainer.out_dir={run}", f"data.synthetic.num_scenes={CLOSED_LOOP.train_scenes}",
-                           *CLOSED_LOOP.pretrain_overrides])
+                          [f"trainer.out_dir={run}", f"data.synthetic.num_scenes={profile.train_scenes}",
+                           *profile.pretrain_overrides])
         res = run_pretrain(cfg, resume=(run / "checkpoints" / "last.ckpt").exists())
         return {"checkpoint": str(res.policy_path), "steps": res.global_step}
 
     def study(checkpoint: str) -> dict[str, Any]:
-        from grbo.plan.study import StudyConfig, run_closed_loop_study
+        from grbo.plan.study import run_closed_loop_study
 
         summary = run_closed_loop_study(checkpoint, data=real_data, synthetic=synthetic_per_type,
-                                        synthetic_seed=synthetic_seed, out_dir=out, device=device,
-                                        cfg=StudyConfig(seeds=seeds, crop_radius=crop_radius))
+                                        synthetic_seed=synthetic_seed, out_dir=out, device=device, cfg=cfg)
         return {"summary": str(out / "summary.json"), "rows": len(summary.get("rows", []))}
 
     ckpt = pipe.stage("pretrain_goal", pretrain)["checkpoint"]
