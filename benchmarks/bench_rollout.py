@@ -73,7 +73,8 @@ def _synthetic_inputs(num_agents: int, vocab):
         token=token, valid=torch.ones(1, a, NUM_TOKEN_SLOTS, dtype=torch.bool), pose=pose, gt_pose=pose,
         gt_valid=torch.ones(1, a, NUM_TOKEN_SLOTS, dtype=torch.bool), ttype=ttype, kind=ttype.clone(),
         size=torch.tensor([4.5, 2.0, 1.6]).expand(1, a, 3), agent_mask=ones, sim_mask=ones, goal=pose[:, :, -1, :2],
-        goal_valid=ones, map_xy=(torch.rand(1, s, 2, generator=g) - 0.5) * 160, map_heading=torch.rand(1, s, generator=g),
+        goal_valid=ones, map_xy=(torch.rand(1, s, 2, generator=g) - 0.5) * 160,
+        map_heading=torch.rand(1, s, generator=g),
         map_shape=torch.zeros(1, s, 11, 2), map_point_type=torch.zeros(1, s, dtype=torch.long),
         map_polygon=torch.zeros(1, s, dtype=torch.long), map_light=torch.zeros(1, s, dtype=torch.long),
         map_valid=torch.ones(1, s, dtype=torch.bool), origin=torch.zeros(1, 3))

@@ -24,7 +24,8 @@ def tiny_model_config(vocab_size: int = 64):
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory) -> Path:
-    """An untrained SmartPolicy with a tiny config and every 32nd token of the shipped vocabulary (64 spread over its range)."""
+    """An untrained SmartPolicy with a tiny config and every 32nd token of the shipped vocabulary
+    (64 tokens spread over its range)."""
     from grbo.model.checkpoint import save_checkpoint
     from grbo.model.policy import SmartPolicy
     from grbo.tokens.vocab import MotionVocab

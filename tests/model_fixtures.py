@@ -27,7 +27,8 @@ def tiny_vocab(k: int = 32, seed: int = 0) -> SimpleNamespace:
         heading = yaw[:, None] * t  # [K, 6]
         # integrate a unicycle exactly enough with fine steps
         x = torch.cumsum(speed[:, None] * torch.cos(heading) * 0.1, 1) - speed[:, None] * 0.1
-        y = torch.cumsum(speed[:, None] * torch.sin(heading) * 0.1, 1) - speed[:, None] * 0.1 * torch.sin(heading[:, :1])
+        y = (torch.cumsum(speed[:, None] * torch.sin(heading) * 0.1, 1)
+             - speed[:, None] * 0.1 * torch.sin(heading[:, :1]))
         traj = torch.stack([x, y, heading], -1)
         traj[:, 0] = 0.0
         length, width = CANONICAL_BOX[ty]

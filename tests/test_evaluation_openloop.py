@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
+from conftest import WOMD
 
 from grbo.cli.main import main
-from conftest import WOMD
 
 FILES = ["gpudrive_bada21415c031740.tfrecord", "smart_1d71990efc3c6c0e.tfrecord"]
 pytestmark = pytest.mark.skipif(not WOMD.exists(), reason="../shared/data/womd not present")

@@ -5,8 +5,14 @@ import json
 import pytest
 
 from grbo.errors import GrboError
-from grbo.evaluation.report import (aggregate, load_results, markdown_table, relative_change,
-                                    select_top_fraction, write_results)
+from grbo.evaluation.report import (
+    aggregate,
+    load_results,
+    markdown_table,
+    relative_change,
+    select_top_fraction,
+    write_results,
+)
 
 
 def _rows():

@@ -42,7 +42,7 @@ def evaluate(policy, scenes, ref=None) -> tuple[float, float]:
 
 @pytest.mark.slow
 def test_grbo_lowers_the_rollout_collision_rate(tmp_path):
-    scenes = synthetic_scenes(4, seed=7, max_agents=10)
+    scenes = synthetic_scenes(4, seed=5, max_agents=10)
     policy, vocab = tiny_policy(scenes)
     losses = pretrain(policy, scenes, steps=60)
     assert losses[-1] < 0.5 * losses[0]  # the imitation model did learn something

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import pytest
@@ -80,13 +79,12 @@ def _real_scenes():
     return list(read_scenarios(sorted(WOMD.glob("*.tfrecord"))))
 
 
-def test_real_scenes_segment_quickly_and_consistently():
+def test_real_scenes_segment_consistently():
+    # speed is measured by benchmarks/bench_tokens.py, not asserted here (machines differ)
     scenes = _real_scenes()
-    times, lights = [], torch.zeros(5, dtype=torch.long)
+    lights = torch.zeros(5, dtype=torch.long)
     for scn in scenes:
-        t0 = time.perf_counter()
         m = segment_map(scn)
-        times.append(time.perf_counter() - t0)
         v = m.valid[0]
         assert v.sum() > 100
         steps = (m.shape[0, v, 1:] - m.shape[0, v, :-1]).norm(dim=-1)
@@ -95,5 +93,4 @@ def test_real_scenes_segment_quickly_and_consistently():
         assert m.shape[0, v, 1, 1].abs().max() < 1e-3  # first interval along +x
         assert m.point_type[0, v].max() <= 9 and m.polygon_class[0, v].max() <= 3
         lights += torch.bincount(m.light[0, v], minlength=5)
-    assert sorted(times)[len(times) // 2] < 0.05  # median per scene, seconds
     assert lights[1:].sum() > 0  # some scenes have signals at index 10

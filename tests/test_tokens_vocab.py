@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -82,13 +81,12 @@ def test_kdisk_covers_every_sample_within_tolerance():
     assert np.median(d) < 0.2
 
 
-def test_kdisk_is_fast_for_a_full_vocabulary():
+def test_kdisk_fills_a_full_vocabulary_from_a_large_pool():
+    # its speed is measured by benchmarks/bench_tokens.py
     rng = np.random.default_rng(1)
     samples = kinematic_windows(0, 200_000, rng)
-    t0 = time.perf_counter()
     tokens = kdisk(samples, 2048, 0.05, (4.8, 2.0), rng)
     assert len(tokens) == 2048
-    assert time.perf_counter() - t0 < 20.0
 
 
 def test_deduplicate_drops_exact_and_near_copies():

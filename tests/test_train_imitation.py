@@ -4,8 +4,8 @@ the CLI with TFRecords and validation, the LR schedule."""
 from __future__ import annotations
 
 import csv
-import math
 import json
+import math
 from pathlib import Path
 
 import pytest

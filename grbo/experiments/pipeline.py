@@ -37,6 +37,7 @@ class Profile:
     safety_fraction: float = 0.1
     eval_seed: int = 0
     gif_scenes: int = 1
+    real_methods: tuple[str, ...] | None = None  # methods also evaluated on --real-data (None: all)
 
 
 def _log(msg: str) -> None:
@@ -132,6 +133,8 @@ class Pipeline:
         evals: dict[tuple[str, str], list[dict[str, Any]]] = {}
         for m in ckpts:
             for split, path in splits.items():
+                if split == "real" and self.p.real_methods is not None and m not in self.p.real_methods:
+                    continue
                 res = self.stage(f"eval_{m}_{split}", lambda m=m, s=split, p=path: self.evaluate(m, ckpts[m], s, p))
                 evals[(m, split)] = res["per_scene"]
         return self.stage("report", lambda: write_report(self.out, self.p, ckpts, evals, data))
