@@ -19,14 +19,15 @@ PROFILES: dict[str, Profile] = {
         methods=("grbo",), rollouts=2, safety_fraction=0.34),
     "demo": Profile(
         name="demo", train_scenes=32, val_scenes=8,
-        pretrain_overrides=("trainer.max_steps=120",),
+        pretrain_overrides=("trainer.max_steps=150", "data.batch_size=2"),
         posttrain_overrides={"grbo": ("data.subset=0.25", "epochs=2")},
         methods=("grbo",), rollouts=32, safety_fraction=0.25),
     "small": Profile(
         name="small", train_scenes=100, val_scenes=20,
         pretrain_overrides=("trainer.max_steps=200",),
-        posttrain_overrides={m: ("epochs=3",) for m in ("grbo", "catk", "reinforce")},
-        methods=("catk", "reinforce", "grbo", "catk+grbo"), rollouts=32, safety_fraction=0.1, gif_scenes=2),
+        posttrain_overrides={m: ("epochs=2",) for m in ("grbo", "catk", "reinforce")},
+        methods=("catk", "reinforce", "grbo", "catk+grbo"), rollouts=32, safety_fraction=0.1, gif_scenes=2,
+        real_methods=("imitation", "grbo")),
 }
 
 
