@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from grbo.constants import WOSAC_ROLLOUTS
-from grbo.data.scenario import Scenario, collate
+from grbo.data.scenario import Scenario
 from grbo.fsutil import atomic_write_text
 
 # paper column -> official bucketed field
@@ -99,18 +99,6 @@ def evaluate_policy(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = 
                         rmm=f"{np.mean([r['realism_meta_metric'] for r in rows]):.4f}")
     bar.close()
     return rows
-
-
-def batched(scenes: Iterable[Scenario], n: int) -> Iterator[Scenario]:
-    """Group single scenes into padded batches of n."""
-    buf: list[Scenario] = []
-    for s in scenes:
-        buf.append(s)
-        if len(buf) == n:
-            yield collate(buf)
-            buf = []
-    if buf:
-        yield collate(buf)
 
 
 def dist_rank() -> tuple[int, int]:
