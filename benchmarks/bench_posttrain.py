@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 import platform
 import statistics
 import time
@@ -31,7 +32,7 @@ from grbo.train.posttrain import _limit_agents, freeze_modules
 from grbo.train.posttrain_config import RewardConfig
 from grbo.train.rewards import compute_rewards
 from grbo.train.rl_losses import grbo_objective, group_advantages
-from grbo.train.rollout_batch import future_inputs, rollout_valid_10hz, score_tokens
+from grbo.train.rollout_batch import future_inputs, rollout_valid_10hz, score_tokens, shared_context
 
 
 def _sync(device: torch.device) -> None:
@@ -47,9 +48,11 @@ def _timed(fn, device):
     return out, time.perf_counter() - t
 
 
-def one_iteration(policy, ref, scn, g: int, k: int, seed: int, opt, device) -> dict[str, float]:
-    """One GRBO iteration on ``scn`` (B scenes, one micro-batch), each phase timed."""
-    engine = RolloutEngine()
+def one_iteration(policy, ref, scn, g: int, k: int, seed: int, opt, device, *, share: bool = True,
+                  precision: str = "fp32") -> dict[str, float]:
+    """One GRBO iteration on ``scn`` (B scenes, one micro-batch), each phase timed. ``share``: one
+    teacher-forcing context for the reference and the policy (what ``GRBOMethod`` does)."""
+    engine = RolloutEngine(precision=precision)
     sampler = bind("top_k", k=k, temperature=1.0)
     gen = torch.Generator(device=device).manual_seed(seed)
     policy.eval()
@@ -59,11 +62,12 @@ def one_iteration(policy, ref, scn, g: int, k: int, seed: int, opt, device) -> d
                                                       RewardConfig(), g), device)
         adv = group_advantages(terms.reward, g)
         r_inputs = future_inputs(ro)
-        ref_s, t_ref = _timed(lambda: score_tokens(ref, ro.inputs, r_inputs, ro.tokens, g)[0], device)
+        ctx, t_ctx = _timed(lambda: shared_context(policy, ro.inputs, r_inputs, g) if share else None, device)
+        ref_s, t_ref = _timed(lambda: score_tokens(ref, ro.inputs, r_inputs, ro.tokens, g, context=ctx)[0], device)
     mask = ro.token_valid & terms.mask.unsqueeze(-1)
 
     def fwd_bwd():
-        s, _ = score_tokens(policy, ro.inputs, r_inputs, ro.tokens, g)
+        s, _ = score_tokens(policy, ro.inputs, r_inputs, ro.tokens, g, context=ctx)
         loss, _, _ = grbo_objective(s.logp, s.logp.detach(), ref_s.logp, adv, mask)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -76,8 +80,9 @@ def one_iteration(policy, ref, scn, g: int, k: int, seed: int, opt, device) -> d
         opt.step()
 
     _, t_opt = _timed(step, device)
-    total = t_roll + t_rew + t_ref + t_fb + t_opt
-    return {"rollout_s": t_roll, "reward_s": t_rew, "ref_score_s": t_ref, "forward_backward_s": t_fb,
+    total = t_roll + t_rew + t_ctx + t_ref + t_fb + t_opt
+    return {"rollout_s": t_roll, "reward_s": t_rew, "context_s": t_ctx, "ref_score_s": t_ref,
+            "forward_backward_s": t_fb,
             "optimizer_s": t_opt, "iteration_s": total, "ratio_iteration_to_rollout": total / t_roll,
             "collision_rate": float(terms.collided.sum() / terms.mask.sum().clamp(min=1))}
 
@@ -106,10 +111,17 @@ def main() -> None:
     freeze_modules(policy, default_freeze(policy))
     opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=5e-5)
     scn = collate(scenes).to(device)
-    one_iteration(policy, ref, scn, args.group_size, args.top_k, 0, opt, device)  # warm-up
-    runs = [one_iteration(policy, ref, scn, args.group_size, args.top_k, r + 1, opt, device)
-            for r in range(args.repeats)]
-    med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    variants = {"shared context, fp32 rollouts": (True, "fp32"), "no sharing, fp32 rollouts": (False, "fp32"),
+                "shared context, bf16 rollouts": (True, "bf16")}
+    for share, prec in variants.values():  # warm-up
+        one_iteration(policy, ref, scn, args.group_size, args.top_k, 0, opt, device, share=share, precision=prec)
+    runs: dict[str, list] = {name: [] for name in variants}
+    for r in range(args.repeats):  # interleaved, so that load changes hit every variant alike
+        for name, (share, prec) in variants.items():
+            runs[name].append(one_iteration(policy, ref, scn, args.group_size, args.top_k, r + 1, opt, device,
+                                            share=share, precision=prec))
+    meds = {name: {k: statistics.median(x[k] for x in rs) for k in rs[0]} for name, rs in runs.items()}
+    med = meds["shared context, fp32 rollouts"]
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({platform.processor() or 'cpu'}, "\
         f"{torch.get_num_threads()} threads)"
     result = {
@@ -117,7 +129,8 @@ def main() -> None:
         "parameters": count_parameters(policy), "vocab_size": args.vocab_size, "scenes": args.scenes,
         "group_size": args.group_size, "rollouts": args.scenes * args.group_size,
         "agents": int(scn.agents.sim_mask.sum()), "top_k": args.top_k, "repeats": args.repeats,
-        "median": med, "runs": runs, "target_ratio": 2.0,
+        "median": med, "variants": meds, "runs": runs, "target_ratio": 2.0,
+        "load_average": os.getloadavg()[0],
     }
     out = Path(args.out)
     tag = "" if device.type == "cpu" else f"_{device.type}"
@@ -126,10 +139,12 @@ def main() -> None:
           f"{args.preset} ({result['parameters']:,} parameters, K={args.vocab_size}), {args.scenes} synthetic scenes x "
           f"G={args.group_size} rollouts, {result['agents']} simulated agents, top-k {args.top_k}; median of "
           f"{args.repeats} iterations after a warm-up.", "",
-          "| phase | seconds |", "|---|---|"]
-    md += [f"| {k} | {v:.3f} |" for k, v in med.items() if k.endswith("_s")]
-    md += ["", f"ratio of a GRBO iteration to the pure rollout cost of its G rollouts: "
-               f"**{med['ratio_iteration_to_rollout']:.2f}** (target < 2)"]
+          "| phase | " + " | ".join(meds) + " |", "|---|" + "---|" * len(meds)]
+    md += [f"| {k} | " + " | ".join(f"{m[k]:.3f}" for m in meds.values()) + " |" for k in med if k.endswith("_s")]
+    md += ["| **iteration / rollout** | " + " | ".join(f"**{m['ratio_iteration_to_rollout']:.2f}**"
+                                                       for m in meds.values()) + " |",
+           "", f"ratio of a GRBO iteration to the pure rollout cost of its G rollouts (default settings): "
+               f"**{med['ratio_iteration_to_rollout']:.2f}** (target < 2); load average {result['load_average']:.1f}"]
     atomic_write_text(out / f"bench_posttrain{tag}.md", "\n".join(md) + "\n")
     print("\n".join(md))
 

@@ -99,7 +99,7 @@ def _uncached_rollout(policy, inp, group_size: int, gen, k: int) -> None:
         pose[:, :, s] = advance(pose[:, :, s - 1], full.ttype, ids, policy.vocab.traj)[..., -1, :]
 
 
-def run_one(num_agents: int, rollouts: int, mode: str, threads: int) -> dict:
+def run_one(num_agents: int, rollouts: int, mode: str, threads: int, precision: str = "fp32") -> dict:
     """One configuration in this process -> timings and peak RSS."""
     torch.set_num_threads(threads)
     from grbo.model.config import ModelConfig
@@ -112,7 +112,7 @@ def run_one(num_agents: int, rollouts: int, mode: str, threads: int) -> dict:
     policy = SmartPolicy(ModelConfig.preset("nano"), vocab).eval()
     inp, source = _inputs(num_agents, vocab)
     gen = torch.Generator().manual_seed(0)
-    engine = RolloutEngine()
+    engine = RolloutEngine(precision=precision)
     with torch.no_grad():
         engine.rollout(policy, None, "top_k", 1, inputs=inp, gen=gen, k=48)  # warm-up
         prof = cProfile.Profile(timer=time.process_time) if mode == "profile" else None
@@ -127,7 +127,8 @@ def run_one(num_agents: int, rollouts: int, mode: str, threads: int) -> dict:
             prof.disable()
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     steps = rollouts * num_agents * 16
-    out = {"agents": num_agents, "rollouts": rollouts, "mode": mode, "threads": threads, "scene": source,
+    out = {"agents": num_agents, "rollouts": rollouts, "mode": mode, "threads": threads, "precision": precision,
+           "scene": source,
            "map_segments": int(inp.map_valid.sum()), "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
            "agent_token_steps_per_s": round(steps / wall, 1),
            "agent_token_steps_per_cpu_s": round(steps / cpu, 1),
@@ -166,9 +167,10 @@ def main() -> None:
     ap.add_argument("--agents", type=int, default=64, help=argparse.SUPPRESS)
     ap.add_argument("--rollouts", type=int, default=32, help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="cached", help=argparse.SUPPRESS)
+    ap.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
-        print(json.dumps(run_one(args.agents, args.rollouts, args.mode, args.threads)))
+        print(json.dumps(run_one(args.agents, args.rollouts, args.mode, args.threads, args.precision)))
         return
     g = 8 if args.quick else 32
     t = str(args.threads)
@@ -179,11 +181,13 @@ def main() -> None:
     }
     out = Path(args.out)
     for a in (16, 64, 128):  # results are written after every run (a killed run keeps its figures)
-        r = _subprocess(["--agents", str(a), "--rollouts", str(g), "--mode", "cached", "--threads", t])
-        r["load_average_after"] = os.getloadavg()[0]
-        result["rollout"].append(r)
-        result["speedup_vs_catk"][a] = round(r["agent_token_steps_per_s"] / CATK_RATE, 2)
-        _write(out, result)
+        for prec in ("fp32", "bf16"):  # side by side, same scene and seed
+            r = _subprocess(["--agents", str(a), "--rollouts", str(g), "--mode", "cached", "--threads", t,
+                             "--precision", prec])
+            r["load_average_after"] = os.getloadavg()[0]
+            result["rollout"].append(r)
+            result["speedup_vs_catk"][f"{a} {prec}"] = round(r["agent_token_steps_per_s"] / CATK_RATE, 2)
+            _write(out, result)
     kv_cached = _subprocess(["--agents", "64", "--rollouts", "2", "--mode", "cached", "--threads", t])
     kv_uncached = _subprocess(["--agents", "64", "--rollouts", "2", "--mode", "uncached", "--threads", t])
     result["kv_cache"] = {"cached_wall_s": kv_cached["wall_s"], "uncached_wall_s": kv_uncached["wall_s"],
@@ -202,12 +206,14 @@ def _write(out: Path, result: dict) -> None:
 
     atomic_write_json(out / "bench_rollout.json", result)
     lines = ["# bench_rollout", "", f"nano, {result['torch_threads']} torch threads, CPU", "",
-             "| agents | rollouts | wall s | cpu s | agent-token-steps/s (wall) | per cpu-s | x CAT-K | "
-             "peak RSS MB | load avg |", "|---|---|---|---|---|---|---|---|---|"]
+             "| agents | precision | rollouts | wall s | cpu s | agent-token-steps/s (wall) | per cpu-s | x CAT-K | "
+             "peak RSS MB | load avg |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rollout"]:
-        lines.append(f"| {r['agents']} | {r['rollouts']} | {r['wall_s']} | {r['cpu_s']} | "
-                     f"{r['agent_token_steps_per_s']} | {r['agent_token_steps_per_cpu_s']} | "
-                     f"{result['speedup_vs_catk'][r['agents']]} | {r['peak_rss_mb']} | {r['load_average_after']:.1f} |")
+        prec = r.get("precision", "fp32")
+        speedup = result["speedup_vs_catk"][f"{r['agents']} {prec}"]
+        lines.append(f"| {r['agents']} | {prec} | {r['rollouts']} | {r['wall_s']} | {r['cpu_s']} | "
+                     f"{r['agent_token_steps_per_s']} | {r['agent_token_steps_per_cpu_s']} | {speedup} | "
+                     f"{r['peak_rss_mb']} | {r['load_average_after']:.1f} |")
     if "kv_cache" in result:
         kv = result["kv_cache"]
         lines += ["", f"KV cache: {kv['cached_wall_s']} s cached vs {kv['uncached_wall_s']} s recomputed "

@@ -21,7 +21,7 @@ def test_bf16_autocast_forward_and_backward_run():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         logits = policy(inp)
     logits.float().logsumexp(-1).mean().backward()
-    assert logits.dtype == torch.bfloat16 and torch.isfinite(logits.float()).all()
+    assert logits.dtype == torch.float32 and torch.isfinite(logits).all()  # logits always leave as fp32
     assert policy.pl2a_rel_emb.w1.grad is not None and policy.pl2a_rel_emb.w1.grad.abs().sum() > 0
     ref = policy(inp)
     assert (logits.float() - ref).abs().mean() < 0.05 * ref.abs().mean()

@@ -49,6 +49,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--p", type=float, default=0.9, help="top_p: nucleus mass")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
+                   help="network compute precision (bf16: faster on AMX CPUs and GPUs)")
     p.add_argument("--limit", type=int, default=0, help="stop after N scenes (0: all)")
     p.set_defaults(func=run)
 
@@ -64,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     options = {name: getattr(args, name) for name in _SAMPLER_OPTIONS[args.sampler]}
     label = " ".join([args.sampler] + [f"{k}={v}" for k, v in options.items()])
     out = Path(args.out)
-    engine = RolloutEngine()
+    engine = RolloutEngine(precision=args.precision)
     scenes = read_scenarios(args.data)
     written: list[Path] = []
     start = time.perf_counter()

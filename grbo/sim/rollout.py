@@ -36,6 +36,8 @@ from grbo.data.scenario import Scenario
 from grbo.geometry import rotate, wrap_angle
 from grbo.sampling.base import Sampler, StepContext, bind
 
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}  # compute dtype of the network in rollouts
+
 
 @dataclass(frozen=True)
 class Rollout:
@@ -61,13 +63,22 @@ class RolloutEngine:
     with_grad: build the autograd graph through the rollout (default off: RL trainers re-score
     the sampled tokens teacher-forced). keep_logits: also return every step's logits.
     The policy's train/eval mode is the caller's choice (evaluate in eval mode).
+    precision: "fp32" (default) or "bf16": the network computes in bfloat16 on a cast copy of the
+    policy (``SmartPolicy.cast``; geometry and the returned log-probs stay float32), 1.5-2x faster
+    on CPUs with AMX and on GPUs; the logits differ from fp32 by ~1e-2 (a different sample path).
     """
 
     def __init__(self, *, with_grad: bool = False, keep_logits: bool = False,
-                 num_steps: int = NUM_FUTURE_TOKENS) -> None:
+                 num_steps: int = NUM_FUTURE_TOKENS, precision: str = "fp32") -> None:
         if not 1 <= num_steps <= NUM_FUTURE_TOKENS:
             raise ValueError(f"num_steps={num_steps}: must be in 1..{NUM_FUTURE_TOKENS}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision={precision!r}: choose one of {sorted(PRECISIONS)}")
+        if with_grad and precision != "fp32":
+            raise ValueError("with_grad rollouts run in fp32 (the policy's own parameters)")
         self.with_grad, self.keep_logits, self.num_steps = with_grad, keep_logits, num_steps
+        self.precision = precision
+        self._cast: tuple[tuple, Any] | None = None  # (key of the source policy, its cast copy)
 
     def rollout(self, policy: Any, scn: Scenario | None, sampler: Sampler | str, group_size: int = 1, *,
                 gen: torch.Generator | None = None, inputs: Any = None, target: Tensor | str | None = None,
@@ -88,6 +99,7 @@ class RolloutEngine:
                 raise ValueError("rollout: give scn or inputs")
             inputs = policy.prepare(scn)
         fn = bind(sampler, **sampler_kw)
+        policy, map_enc = self._in_precision(policy, map_enc)
         g = group_size
         tgt, tgt_valid = self._targets(inputs, g, target, target_valid)
         idx = _relevant_agents(inputs)  # [B, A'] agents that can matter; the rest stay put
@@ -105,6 +117,20 @@ class RolloutEngine:
         full["traj"] = inputs.to_scene(full.pop("traj_work"))
         scn_g = scn.repeat_interleave(g) if scn is not None else None
         return Rollout(**full, group_size=g, inputs=inputs, scn=scn_g)
+
+    def _in_precision(self, policy: Any, map_enc: Any) -> tuple[Any, Any]:
+        """The policy (and a cached map encoding) in the engine's precision; the cast copy is kept
+        while the source policy's parameters are unchanged (same tensors, same versions)."""
+        dtype = PRECISIONS[self.precision]
+        if dtype == torch.float32 or not hasattr(policy, "cast"):
+            return policy, map_enc
+        params = list(policy.parameters())
+        key = (id(policy), tuple(p.data_ptr() for p in params[:4]), sum(p._version for p in params))
+        if self._cast is None or self._cast[0] != key:
+            self._cast = (key, policy.cast(dtype).train(policy.training))
+        if map_enc is not None and map_enc.feat.dtype != dtype:
+            map_enc = map_enc.to_dtype(dtype)
+        return self._cast[1], map_enc
 
     def _targets(self, inp: Any, g: int, target: Tensor | str | None,
                  valid: Tensor | None) -> tuple[Tensor | None, Tensor | None]:

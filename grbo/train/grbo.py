@@ -29,7 +29,7 @@ from torch import Tensor
 
 from grbo.train.posttrain_config import PosttrainConfig
 from grbo.train.rl_losses import grbo_objective, group_advantages, k3_kl, nested_mean
-from grbo.train.rollout_batch import collect_rollouts, future_inputs, rollout_stats, score_tokens
+from grbo.train.rollout_batch import collect_rollouts, future_inputs, rollout_stats, score_tokens, shared_context
 
 # Parameters CAT-K fine-tunes (reference section 3.5); everything else is frozen by default.
 TRAINABLE_DEFAULT = ("t_layers", "pl2a_layers", "a2a_layers", "head", "goal_emb")
@@ -55,6 +55,7 @@ class RLBatch:
     logp_ref: Tensor  # [R, A, 16]
     rollout_logp: Tensor  # [R, A, 16] as reported by the engine (diagnostic only)
     logp_old: Tensor | None = None  # [R, A, 16], set in PPO epoch 0
+    context: Any = None  # shared TeacherContext of the rollout rows (``shared_context``), or None
 
 
 class RLMethodBase:
@@ -86,9 +87,10 @@ class RLMethodBase:
         with torch.no_grad():
             inputs = c.ro.inputs
             r_inputs = future_inputs(c.ro)
-            ref_scored, _ = score_tokens(self.ref, inputs, r_inputs, c.ro.tokens, g)
+            ctx = shared_context(self.policy, inputs, r_inputs, g)
+            ref_scored, _ = score_tokens(self.ref, inputs, r_inputs, c.ro.tokens, g, context=ctx)
         batch = RLBatch(inputs=inputs, rollout_inputs=r_inputs, tokens=c.ro.tokens, mask=c.mask,
-                        reward=reward, adv=adv, logp_ref=ref_scored.logp, rollout_logp=c.ro.logp)
+                        reward=reward, adv=adv, logp_ref=ref_scored.logp, rollout_logp=c.ro.logp, context=ctx)
         stats = rollout_stats(c, g, adv, self.vocab_size)
         _, n_rollouts = nested_mean(torch.zeros_like(c.mask, dtype=torch.float32), c.mask)
         return batch, stats, float(n_rollouts)
@@ -99,7 +101,7 @@ class RLMethodBase:
     def score(self, batch: RLBatch):
         self.policy.eval()  # dropout off: epoch-0 ratios are exactly 1
         scored, _ = score_tokens(self.policy, batch.inputs, batch.rollout_inputs, batch.tokens,
-                                 self.group_size)
+                                 self.group_size, context=batch.context)
         return scored
 
     def common_stats(self, batch: RLBatch, logp: Tensor, entropy: Tensor) -> dict[str, float]:

@@ -140,7 +140,8 @@ class _Run:
         chosen = choose_subset(ids, cfg.data.subset, cfg.data.subset_seed)
         self.scenes = [_limit_agents(scenes[i], cfg.data.max_agents) for i in chosen]
         subset_ids = [ids[i] for i in chosen]
-        self.method = method_class(cfg.method)(cfg, self.policy, self.ref, self.vocab, RolloutEngine())
+        self.method = method_class(cfg.method)(cfg, self.policy, self.ref, self.vocab,
+                                                    RolloutEngine(precision=cfg.rollout_precision))
         prefixes = cfg.freeze if cfg.freeze is not None else self.method.default_freeze
         self.policy.requires_grad_(True)
         freeze_modules(self.policy, tuple(prefixes))

@@ -81,6 +81,7 @@ class PosttrainConfig:
     top_k: int = 48  # K of top-k sampling during training rollouts
     temperature: float = 1.0
     catk_k: int = 32  # CAT-K: closest-to-log among the catk_k most likely tokens
+    rollout_precision: str = "fp32"  # "bf16": rollouts on a bfloat16 copy (faster; re-scoring stays fp32)
     # ---- objective
     beta: float = 0.1  # weight of the k3 KL to the frozen reference
     eps_low: float = 0.2
@@ -117,6 +118,7 @@ class PosttrainConfig:
             ("weight_decay", self.weight_decay >= 0), ("grad_clip", self.grad_clip >= 0),
             ("log_every", self.log_every >= 1), ("ckpt_every", self.ckpt_every >= 1),
             ("label_smoothing", 0 <= self.label_smoothing < 1), ("max_iterations", self.max_iterations >= 0),
+            ("rollout_precision", self.rollout_precision in ("fp32", "bf16")),
         ]
         for name, ok in checks:
             if not ok:

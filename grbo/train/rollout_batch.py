@@ -41,7 +41,8 @@ def repeat_map_encoding(enc: Any, g: int) -> Any:
         return enc
     rep = lambda t: t.repeat_interleave(g, 0)  # noqa: E731
     return dataclasses.replace(enc, feat=rep(enc.feat), pose=rep(enc.pose), valid=rep(enc.valid),
-                               kv=[(rep(k), rep(v)) for k, v in enc.kv])
+                               kv=[(rep(k), rep(v)) for k, v in enc.kv],
+                               grid=enc.grid.repeat_interleave(g) if enc.grid is not None else None)
 
 
 def future_inputs(ro: Any) -> Any:
@@ -53,17 +54,37 @@ def future_inputs(ro: Any) -> Any:
 
 
 def score_tokens(policy: torch.nn.Module, inputs: Any, rollout_inputs: Any, tokens: Tensor, g: int,
-                 *, logits_out: bool = False) -> tuple[Scored, Tensor | None]:
+                 *, logits_out: bool = False, context: Any = None) -> tuple[Scored, Tensor | None]:
     """Score the sampled ``tokens [R, A, 16]`` teacher-forced. ``inputs``: PolicyInputs of the B
     scenes (the map is encoded once per scene and shared by its G rows); ``rollout_inputs``: the
-    R-row inputs from ``future_inputs``. Returns (Scored, logits [R, A, 16, K] if asked)."""
-    enc = repeat_map_encoding(policy.encode_map(inputs), g)
-    logits = policy(rollout_inputs, map_enc=enc)[:, :, PRED].float()  # [R, A, 16, K]
+    R-row inputs from ``future_inputs``; ``context``: a ``shared_context`` of them (then the
+    map encoding and edge embeddings are not recomputed). Returns (Scored, logits [R, A, 16, K] if asked)."""
+    if context is not None:
+        logits = policy(rollout_inputs, context=context)[:, :, PRED].float()
+    else:
+        enc = repeat_map_encoding(policy.encode_map(inputs), g)
+        logits = policy(rollout_inputs, map_enc=enc)[:, :, PRED].float()  # [R, A, 16, K]
     logp_all = torch.log_softmax(logits, -1)
     logp = logp_all.gather(-1, tokens.clamp(min=0).unsqueeze(-1)).squeeze(-1)
     with torch.no_grad():
         entropy = -(logp_all.exp() * logp_all).sum(-1)
     return Scored(logp=logp, entropy=entropy), (logits if logits_out else None)
+
+
+def shared_context(policy: torch.nn.Module, inputs: Any, rollout_inputs: Any, g: int) -> Any:
+    """The ``TeacherContext`` of the rollout rows (eval mode, no grad) when the policy's context
+    modules are frozen (the default of every method: map encoder and input embeddings), else None.
+    Frozen, they equal the reference's (both start from the same checkpoint), so the reference and
+    every PPO epoch re-use one context: the map encoder and the per-edge Fourier embeddings run
+    once per batch instead of 1 + ppo_epochs times."""
+    if not hasattr(policy, "context_frozen") or not policy.context_frozen():
+        return None
+    was_training = policy.training
+    policy.eval()
+    with torch.no_grad():
+        ctx = policy.teacher_context(rollout_inputs, repeat_map_encoding(policy.encode_map(inputs), g))
+    policy.train(was_training)
+    return ctx
 
 
 def rollout_valid_10hz(token_valid: Tensor) -> Tensor:
@@ -144,4 +165,5 @@ def entropy_norm(entropy: Tensor, mask: Tensor, vocab_size: int) -> float:
 
 
 __all__ = ["Collected", "PRED", "Scored", "categorical_entropy", "collect_rollouts", "entropy_norm",
-           "future_inputs", "repeat_map_encoding", "rollout_stats", "rollout_valid_10hz", "score_tokens"]
+           "future_inputs", "repeat_map_encoding", "rollout_stats", "rollout_valid_10hz", "score_tokens",
+           "shared_context"]

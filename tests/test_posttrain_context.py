@@ -1,0 +1,61 @@
+"""A shared teacher-forcing context (``rollout_batch.shared_context``) gives the same log-probs and
+gradients as scoring from scratch, and is only built when the context modules are frozen."""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from model_fixtures import small_config, synthetic_inputs, tiny_vocab
+
+from grbo.model.policy import SmartPolicy
+from grbo.sim.rollout import RolloutEngine
+from grbo.train.grbo import default_freeze
+from grbo.train.posttrain import freeze_modules
+from grbo.train.rollout_batch import future_inputs, score_tokens, shared_context
+
+
+def _setup():
+    vocab = tiny_vocab()
+    torch.manual_seed(0)
+    policy = SmartPolicy(small_config(), vocab)
+    inp = synthetic_inputs(vocab, num_scenes=2, num_agents=7, num_segments=60)
+    g = 3
+    ro = RolloutEngine().rollout(policy.eval(), None, "top_k", g, inputs=inp, gen=torch.Generator().manual_seed(1), k=5)
+    return policy, ro, g
+
+
+def test_shared_context_scores_equal_fresh_scores_with_equal_gradients():
+    policy, ro, g = _setup()
+    ref = copy.deepcopy(policy).eval().requires_grad_(False)
+    assert shared_context(policy, ro.inputs, future_inputs(ro), g) is None  # nothing frozen yet
+    freeze_modules(policy, default_freeze(policy))
+    assert policy.context_frozen()
+    r_inputs = future_inputs(ro)
+    ctx = shared_context(policy, ro.inputs, r_inputs, g)
+    assert ctx is not None
+    with torch.no_grad():
+        # the reference is scored with the policy's context: same numbers as with its own
+        a, _ = score_tokens(ref, ro.inputs, r_inputs, ro.tokens, g)
+        b, _ = score_tokens(ref, ro.inputs, r_inputs, ro.tokens, g, context=ctx)
+    assert torch.allclose(a.logp, b.logp, atol=1e-5)
+    # policy scores and their gradients (after a change of the trainable layers)
+    with torch.no_grad():
+        policy.head[-1].weight.add_(0.05 * torch.randn_like(policy.head[-1].weight))
+        policy.a2a_layers[0].to_q.weight.mul_(1.3)
+    policy.eval()
+    grads = []
+    for c in (None, ctx):
+        policy.zero_grad(set_to_none=True)
+        s, _ = score_tokens(policy, ro.inputs, r_inputs, ro.tokens, g, context=c)
+        s.logp[ro.token_valid].sum().backward()
+        grads.append({n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None})
+        logp = s.logp.detach()
+        if c is None:
+            fresh = logp
+    assert torch.allclose(fresh, logp, atol=1e-5)
+    assert set(grads[0]) == set(grads[1]) and len(grads[0]) > 10
+    for n in grads[0]:
+        assert torch.allclose(grads[0][n], grads[1][n], atol=1e-5, rtol=1e-4), n
+    # the layers changed, so the policy's scores differ from the reference's: the context is not stale
+    assert float((logp - b.logp)[ro.token_valid].abs().max()) > 1e-3
