@@ -50,9 +50,10 @@ def _timed(fn, device):
 
 def one_iteration(policy, ref, scn, g: int, k: int, seed: int, opt, device, *, share: bool = True,
                   precision: str = "fp32") -> dict[str, float]:
-    """One GRBO iteration on ``scn`` (B scenes, one micro-batch), each phase timed. ``share``: one
-    teacher-forcing context for the reference and the policy (what ``GRBOMethod`` does)."""
-    engine = RolloutEngine(precision=precision)
+    """One GRBO iteration on ``scn`` (B scenes, one micro-batch), each phase timed. ``share``: the
+    rollout records its teacher-forcing context and the reference and the policy re-use it (what
+    ``GRBOMethod`` does; with bf16 rollouts the context is computed once in fp32 instead)."""
+    engine = RolloutEngine(precision=precision, record_context=share)
     sampler = bind("top_k", k=k, temperature=1.0)
     gen = torch.Generator(device=device).manual_seed(seed)
     policy.eval()
@@ -62,7 +63,7 @@ def one_iteration(policy, ref, scn, g: int, k: int, seed: int, opt, device, *, s
                                                       RewardConfig(), g), device)
         adv = group_advantages(terms.reward, g)
         r_inputs = future_inputs(ro)
-        ctx, t_ctx = _timed(lambda: shared_context(policy, ro.inputs, r_inputs, g) if share else None, device)
+        ctx, t_ctx = _timed(lambda: shared_context(policy, ro.inputs, r_inputs, g, ro) if share else None, device)
         ref_s, t_ref = _timed(lambda: score_tokens(ref, ro.inputs, r_inputs, ro.tokens, g, context=ctx)[0], device)
     mask = ro.token_valid & terms.mask.unsqueeze(-1)
 

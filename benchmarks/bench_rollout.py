@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 CATK_RATE = 1200.0  # agent-token-steps/s, reference measurement on this machine
+CATK_SCENE_S = 17.0  # CAT-K median wall seconds per real scene (32 rollouts x 16 steps, 2 threads)
 SCENE = "smart_1c83f56236e33b4.tfrecord"  # 58 simulated agents, 3202 map segments
 
 
@@ -138,6 +139,41 @@ def run_one(num_agents: int, rollouts: int, mode: str, threads: int, precision: 
     return out
 
 
+def run_real(threads: int, precision: str, limit: int = 0) -> dict:
+    """32 rollouts x 16 steps of every real scene (``../shared/data/womd``), as CAT-K's reference
+    measurement: per-scene wall and CPU seconds, median over the scenes."""
+    import statistics
+
+    torch.set_num_threads(threads)
+    from grbo.data.womd import read_scenarios
+    from grbo.model.config import ModelConfig
+    from grbo.model.policy import SmartPolicy
+    from grbo.sim.rollout import RolloutEngine
+    from grbo.tokens.vocab import MotionVocab
+
+    files = sorted((Path(__file__).resolve().parents[2] / "shared" / "data" / "womd").glob("*.tfrecord"))
+    files = files[:limit] if limit else files
+    if not files:
+        return {}
+    torch.manual_seed(0)
+    policy = SmartPolicy(ModelConfig.preset("nano"), MotionVocab.default()).eval()
+    engine = RolloutEngine(precision=precision)
+    rows = []
+    with torch.no_grad():
+        for i, f in enumerate(files):
+            scn = next(iter(read_scenarios(f)))
+            if i == 0:
+                engine.rollout(policy, scn, "top_k", 1, gen=torch.Generator().manual_seed(0), k=48)  # warm-up
+            wall, cpu = time.perf_counter(), time.process_time()
+            engine.rollout(policy, scn, "top_k", 32, gen=torch.Generator().manual_seed(0), k=48)
+            rows.append({"scene": f.name, "sim_agents": int(scn.agents.sim_mask.sum()),
+                         "wall_s": round(time.perf_counter() - wall, 3), "cpu_s": round(time.process_time() - cpu, 3)})
+    return {"threads": threads, "precision": precision, "scenes": len(rows),
+            "median_wall_s": statistics.median(r["wall_s"] for r in rows),
+            "median_cpu_s": statistics.median(r["cpu_s"] for r in rows), "per_scene": rows,
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+
+
 def _shares(prof: cProfile.Profile, total: float) -> dict[str, float]:
     """Share of CPU time in the main parts of a decoding step."""
     stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
@@ -168,7 +204,11 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=32, help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="cached", help=argparse.SUPPRESS)
     ap.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)
+    ap.add_argument("--real", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.real:
+        print(json.dumps(run_real(args.threads, args.precision)))
+        return
     if args.one:
         print(json.dumps(run_one(args.agents, args.rollouts, args.mode, args.threads, args.precision)))
         return
@@ -187,6 +227,14 @@ def main() -> None:
             r["load_average_after"] = os.getloadavg()[0]
             result["rollout"].append(r)
             result["speedup_vs_catk"][f"{a} {prec}"] = round(r["agent_token_steps_per_s"] / CATK_RATE, 2)
+            _write(out, result)
+    result["real_scenes"] = []
+    for prec in ("fp32", "bf16"):  # CAT-K's own setting: every real scene, 32 rollouts x 16 steps
+        r = _subprocess(["--real", "--threads", t, "--precision", prec])
+        if r:
+            r["load_average_after"] = os.getloadavg()[0]
+            r["speedup_vs_catk_median"] = round(CATK_SCENE_S / r["median_wall_s"], 2)
+            result["real_scenes"].append(r)
             _write(out, result)
     kv_cached = _subprocess(["--agents", "64", "--rollouts", "2", "--mode", "cached", "--threads", t])
     kv_uncached = _subprocess(["--agents", "64", "--rollouts", "2", "--mode", "uncached", "--threads", t])
@@ -214,6 +262,11 @@ def _write(out: Path, result: dict) -> None:
         lines.append(f"| {r['agents']} | {prec} | {r['rollouts']} | {r['wall_s']} | {r['cpu_s']} | "
                      f"{r['agent_token_steps_per_s']} | {r['agent_token_steps_per_cpu_s']} | {speedup} | "
                      f"{r['peak_rss_mb']} | {r['load_average_after']:.1f} |")
+    for r in result.get("real_scenes", []):
+        lines += ["", f"Real scenes ({r['scenes']} WOMD scenes, 32 rollouts x 16 steps, {r['threads']} threads, "
+                  f"{r['precision']}): median {r['median_wall_s']:.2f} s wall, {r['median_cpu_s']:.2f} s CPU per scene "
+                  f"(CAT-K: {CATK_SCENE_S:.0f} s wall -> x{r['speedup_vs_catk_median']}); "
+                  f"load average {r['load_average_after']:.1f}"]
     if "kv_cache" in result:
         kv = result["kv_cache"]
         lines += ["", f"KV cache: {kv['cached_wall_s']} s cached vs {kv['uncached_wall_s']} s recomputed "

@@ -12,14 +12,21 @@ from grbo.model.policy import SmartPolicy
 from grbo.sim.rollout import RolloutEngine
 from grbo.train.grbo import default_freeze
 from grbo.train.posttrain import freeze_modules
-from grbo.train.rollout_batch import future_inputs, score_tokens, shared_context
+from grbo.train.rollout_batch import (
+    PRED,
+    future_inputs,
+    repeat_map_encoding,
+    score_tokens,
+    scoring_view,
+    shared_context,
+)
 
 
 def _setup():
     vocab = tiny_vocab()
     torch.manual_seed(0)
     policy = SmartPolicy(small_config(), vocab)
-    inp = synthetic_inputs(vocab, num_scenes=2, num_agents=7, num_segments=60)
+    inp = synthetic_inputs(vocab, num_scenes=2, num_agents=9, num_segments=60, num_padded=2)
     g = 3
     ro = RolloutEngine().rollout(policy.eval(), None, "top_k", g, inputs=inp, gen=torch.Generator().manual_seed(1), k=5)
     return policy, ro, g
@@ -59,3 +66,43 @@ def test_shared_context_scores_equal_fresh_scores_with_equal_gradients():
         assert torch.allclose(grads[0][n], grads[1][n], atol=1e-5, rtol=1e-4), n
     # the layers changed, so the policy's scores differ from the reference's: the context is not stale
     assert float((logp - b.logp)[ro.token_valid].abs().max()) > 1e-3
+
+
+def test_scoring_view_drops_slot_17_and_idle_agents_without_changing_the_scores():
+    policy, ro, g = _setup()
+    policy.eval()
+    r_inputs = future_inputs(ro)
+    sub, idx = scoring_view(r_inputs)
+    assert sub.num_slots == 17 and sub.num_agents < r_inputs.num_agents  # padded agents dropped
+    with torch.no_grad():
+        full = policy(r_inputs, map_enc=repeat_map_encoding(policy.encode_map(ro.inputs), g))[:, :, PRED]
+        logp_full = torch.log_softmax(full, -1).gather(-1, ro.tokens.clamp(min=0).unsqueeze(-1)).squeeze(-1)
+        scored, logits = score_tokens(policy, ro.inputs, r_inputs, ro.tokens, g, logits_out=True)
+    v = ro.token_valid
+    assert int(v.sum()) > 20
+    assert torch.allclose(scored.logp[v], logp_full[v], atol=1e-5)
+    assert torch.allclose(logits[v], full[v], atol=1e-5)
+
+
+def test_context_recorded_by_the_engine_equals_the_teacher_forced_one():
+    policy, _, g = _setup()
+    freeze_modules(policy, default_freeze(policy))
+    policy.eval()
+    vocab = policy.vocab
+    inp = synthetic_inputs(vocab, num_scenes=2, num_agents=9, num_segments=60, num_padded=2)
+    ro = RolloutEngine(record_context=True).rollout(policy, None, "top_k", g, inputs=inp,
+                                                    gen=torch.Generator().manual_seed(1), k=5)
+    assert ro.context is not None and ro.context.x.shape[2] == 17
+    r_inputs = future_inputs(ro)
+    rec = shared_context(policy, ro.inputs, r_inputs, g, ro)
+    assert rec is ro.context  # taken from the rollout, not recomputed
+    fresh = shared_context(policy, ro.inputs, r_inputs, g)
+    assert torch.allclose(rec.x, fresh.x, atol=1e-5)
+    with torch.no_grad():
+        a, _ = score_tokens(policy, ro.inputs, r_inputs, ro.tokens, g, context=rec)
+        b, _ = score_tokens(policy, ro.inputs, r_inputs, ro.tokens, g, context=fresh)
+        c, _ = score_tokens(policy, ro.inputs, r_inputs, ro.tokens, g)
+    v = ro.token_valid
+    assert torch.allclose(a.logp[v], c.logp[v], atol=1e-5) and torch.allclose(b.logp[v], c.logp[v], atol=1e-5)
+    # and the logp the rollout reported (same policy, same tokens) agree with the re-scored ones
+    assert torch.allclose(ro.logp[v], c.logp[v], atol=1e-4)

@@ -43,6 +43,9 @@ class ModelConfig:
     # interpolation in tables of this many points per input component (``FourierTable``). An
     # approximation: see benchmarks/results/bench_model_speed.md for the speed and logit error.
     edge_table_size: int = 0
+    # Training memory option, on by default: recompute the relative edge embeddings' MLPs in backward
+    # instead of storing their intermediates (``grbo.model.recompute``); exact, no effect without grad.
+    recompute_edges: bool = True
 
     def __post_init__(self) -> None:
         checks = {

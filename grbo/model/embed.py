@@ -77,7 +77,7 @@ class FourierEmbedding(nn.Module):
         parts = [self._rows(flat[i:i + _ROW_CHUNK], [c[i:i + _ROW_CHUNK] for c in cats], table)
                  for i in range(0, flat.shape[0], _ROW_CHUNK)]
         if not parts:  # no rows (e.g. no edges at all)
-            parts = [self.out(flat.new_zeros(0, self.hidden_dim))]
+            parts = [self.out(flat.new_zeros(0, self.hidden_dim, dtype=self.w2.dtype))]
         return (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)
 
     def _rows(self, x: Tensor, cats: list[Tensor], table: FourierTable | None) -> Tensor:
@@ -92,10 +92,12 @@ class FourierEmbedding(nn.Module):
         The first Linear is split into its cos, sin and raw-value columns (no concatenated
         features); out-of-place ops only, so that autocast can cast every matmul."""
         nf = self.freqs.weight.shape[1]
-        angle = xd * (self.freqs.weight[d] * (2 * math.pi))  # [E, F]
+        # angles in float32 whatever the weights' dtype (bf16 would lose whole radians at 20 m)
+        angle = xd.float() * (self.freqs.weight[d].float() * (2 * math.pi))  # [E, F]
         w1 = self.w1[d]  # [2F+1, h]
-        hid = torch.addmm(torch.addcmul(self.b1[d], xd, w1[2 * nf]), angle.cos(), w1[:nf])
-        hid = torch.addmm(hid, angle.sin(), w1[nf:2 * nf])
+        dt = w1.dtype
+        hid = torch.addmm(torch.addcmul(self.b1[d], xd.to(dt), w1[2 * nf]), angle.cos().to(dt), w1[:nf])
+        hid = torch.addmm(hid, angle.sin().to(dt), w1[nf:2 * nf])
         return F.layer_norm(hid, (self.hidden_dim,), self.ln_weight[d], self.ln_bias[d]).relu_()
 
     def _components(self, x: Tensor) -> Tensor:
@@ -112,7 +114,8 @@ class FourierEmbedding(nn.Module):
         if len(lo) != self.input_dim or len(hi) != self.input_dim or size < 2:
             raise ValueError(f"tabulate: need {self.input_dim} ranges and size >= 2, got {lo}, {hi}, {size}")
         w = self.w1
-        lo_t, hi_t = w.new_tensor(lo), w.new_tensor(hi)
+        lo_t = torch.tensor(lo, dtype=torch.float32, device=w.device)  # float32 grid whatever w's dtype
+        hi_t = torch.tensor(hi, dtype=torch.float32, device=w.device)
         grid = lo_t + (hi_t - lo_t) * torch.linspace(0, 1, size, device=w.device).unsqueeze(1)  # [size, D]
         vals = torch.stack([self._hidden(grid[:, d:d + 1], d) @ self.w2[d] for d in range(self.input_dim)])
         return FourierTable(vals, lo_t, hi_t)

@@ -7,7 +7,9 @@ head, shared across agent types, gives K logits; the output at slot s predicts s
 
 Two ways to run it that give the same logits: ``forward`` (teacher-forced, all slots at once)
 and ``begin`` / ``step`` (incremental; each step processes only the new slot and reads keys and
-values of earlier slots from a per-layer cache). Both go through ``_decode``.
+values of earlier slots from a per-layer cache). Both go through ``_edges`` (neighbourhoods and
+relative embeddings) and ``_layers``; ``teacher_context`` exposes the first half so that a
+post-training batch computes it once for the policy, its reference and every PPO epoch.
 
 Shape letters: B scenes, G rollouts per scene, N = B*G rollout rows, A agents, T slots,
 S map segments, K tokens, h hidden width, n neighbours per query.
@@ -15,8 +17,9 @@ S map segments, K tokens, h hidden width, n neighbours per query.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -29,47 +32,20 @@ from grbo.model.attention import (
     edge_features,
     gather_rows,
     masked_fill_rows,
-    normalize_rel,
     radius_neighbors,
     relative_pose_features,
 )
 from grbo.model.config import ModelConfig
 from grbo.model.embed import FourierEmbedding, FourierTable, MLPEmbedding, MLPLayer, init_weights
+from grbo.model.grid import maybe_grid, search_neighbors
 from grbo.model.inputs import PolicyInputs
+from grbo.model.record import StepRecord, context_from_record, expand_record
+from grbo.model.state import LAYER_MODULES, DecodeCache, Edges, MapEncoding, TeacherContext
 
 NUM_POINT_TYPES, NUM_POLYGON_CLASSES, NUM_LIGHT_CLASSES = 10, 4, 5
 NUM_AGENT_KINDS = 4  # AgentKind incl. OTHER
 NUM_VOCAB_TYPES = 3
 _COMPACT_BELOW = 0.5  # embed only the real edges when fewer than this share of slots are real
-
-
-@dataclass
-class MapEncoding:
-    """Encoded map of B scenes, reusable across rollouts and calls."""
-
-    feat: Tensor  # [B, S, h]
-    pose: Tensor  # [B, S, 3] segment start and orientation, working frame
-    valid: Tensor  # [B, S]
-    kv: list[tuple[Tensor, Tensor]]  # per agent layer: map-to-agent keys, values [B, S, inner]
-
-
-@dataclass
-class DecodeCache:
-    """State of incremental decoding for N = B*G rollout rows (mutated by ``step``)."""
-
-    map_enc: MapEncoding
-    group_size: int
-    table: Tensor  # [3, K, h] token embeddings
-    ttype: Tensor  # [N, A]
-    agent_cat: Tensor  # [N, A, 1, h] kind + shape embedding
-    goal: Tensor  # [N, A, 2]
-    goal_valid: Tensor  # [N, A]
-    pose: Tensor  # [N, A, 18, 3] poses of processed slots
-    keep: Tensor  # [N, A, 18] slots visible to temporal attention
-    k_t: list[Tensor]  # per layer [N, A, 18, inner]
-    v_t: list[Tensor]
-    t: int = 0  # next slot to process
-    tables: dict[str, FourierTable] | None = None  # edge-embedding tables (cfg.edge_table_size > 0)
 
 
 class SmartPolicy(nn.Module):
@@ -108,6 +84,24 @@ class SmartPolicy(nn.Module):
         self.head = MLPLayer(h, h, k)
         self.apply(init_weights)
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """Compute dtype of the network (float32, or e.g. bfloat16 for a ``cast`` copy)."""
+        return self.head[-1].weight.dtype
+
+    def cast(self, dtype: torch.dtype) -> SmartPolicy:
+        """A copy of this policy computing in ``dtype`` (torch.bfloat16: AMX / tensor-core matmuls,
+        2-4x faster rollouts). Geometry stays float32 (poses, neighbour search, edge features) and so
+        do the learnable Fourier frequencies; logits come out float32. For inference: the copy shares
+        nothing with this policy (cast again after an update)."""
+        if dtype == self.dtype:
+            return self
+        out = copy.deepcopy(self).to(dtype)
+        for mod_out, mod in zip(out.modules(), self.modules()):
+            if isinstance(mod, FourierEmbedding):
+                mod_out.freqs.weight.data = mod.freqs.weight.data.clone()
+        return out
+
     def prepare(self, scn: Any) -> PolicyInputs:
         """``build_inputs`` of a Scenario with this policy's vocabulary, on the policy's device."""
         from grbo.model.inputs import build_inputs
@@ -130,10 +124,11 @@ class SmartPolicy(nn.Module):
             xy, heading = xy.new_zeros(b, 1, 2), heading.new_zeros(b, 1)
             shape = shape.new_zeros(b, 1, shape.shape[-1])
             valid, cats = valid.new_zeros(b, 1), tuple(t.new_zeros(b, 1) for t in cats)
-        x = (self.map_token_emb(shape) + self.map_point_type_emb(cats[0]) + self.map_polygon_emb(cats[1])
-             + self.map_light_emb(cats[2]))
-        idx, mask = radius_neighbors(xy, xy, c.pl2pl_radius, c.pl2pl_max_neighbors,
-                                     query_valid=valid, key_valid=valid, exclude_self=True)
+        x = (self.map_token_emb(shape.to(self.dtype)) + self.map_point_type_emb(cats[0])
+             + self.map_polygon_emb(cats[1]) + self.map_light_emb(cats[2]))
+        idx, mask = search_neighbors(xy, xy, c.pl2pl_radius, c.pl2pl_max_neighbors, query_valid=valid,
+                                     key_valid=valid, grid=maybe_grid(xy, valid, c.pl2pl_radius),
+                                     exclude_self=True)
         pose = torch.cat([xy, heading.unsqueeze(-1)], -1)
         src = gather_rows(pose, idx)  # [B, S, n, 3]
         feat = edge_features(src, pose.unsqueeze(2))
@@ -142,44 +137,65 @@ class SmartPolicy(nn.Module):
             k, v = layer.project_source(x)
             x = layer(x, gather_rows(k, idx), gather_rows(v, idx), rel, mask)
         x = masked_fill_rows(x, valid)
-        kv = [layer.project_source(x) for layer in self.pl2a_layers]
-        return MapEncoding(feat=x, pose=pose, valid=valid, kv=kv)
+        grid = maybe_grid(xy, valid, c.pl2a_radius)
+        return MapEncoding(feat=x, pose=pose, valid=valid, kv=self._map_kv(x), grid=grid)
+
+    def _map_kv(self, feat: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Map-to-agent keys and values of every agent layer from map features [B, S, h]."""
+        return [layer.project_source(feat) for layer in self.pl2a_layers]
 
     def token_table(self) -> Tensor:
         """[3, K, h] embedding of every token's final box, per vocabulary type."""
         return torch.stack([emb(self.token_box[i]) for i, emb in enumerate(self.token_emb)])
 
     # ---- teacher-forced ----------------------------------------------------------------------
-    def forward(self, inp: PolicyInputs, map_enc: MapEncoding | None = None, group_size: int = 1) -> Tensor:
+    def forward(self, inp: PolicyInputs, map_enc: MapEncoding | None = None, group_size: int = 1,
+                context: TeacherContext | None = None) -> Tensor:
         """Teacher-forced logits [R, A, T, K] over the T slots of ``inp`` (the output at slot s
         predicts slot s + 1). With ``group_size`` G, the R = B*G rows of ``inp`` are G rollouts
         of each of B scenes (rows b*G .. b*G+G-1, e.g. ``inputs.repeat_interleave(G).with_future``)
-        and the map is encoded once per scene. ``map_enc`` reuses an encoding of the B scenes."""
-        if map_enc is None:
-            map_enc = self.encode_map(inp if group_size == 1 else inp.every(group_size))
-        t_all = inp.num_slots
-        table = self.token_table()
-        x = self._slot_input(table, inp.ttype.unsqueeze(-1), inp.token, inp.pose,
-                             _prev_pose(inp.pose), self._agent_cat(inp))
-        keep = self._keep(inp.valid)
-        slots = torch.arange(t_all, device=x.device)
-        t_edges = self._temporal_edges(inp.pose, keep, inp.pose, keep, slots)
+        and the map is encoded once per scene. ``map_enc`` reuses an encoding of the B scenes.
+        ``context``: a ``teacher_context`` of the same ``inp`` (then map_enc / group_size are its own)."""
+        if context is None:
+            context = self.teacher_context(inp, map_enc, group_size)
+            map_enc = context.map_enc
+        else:
+            map_enc = dataclasses.replace(context.map_enc, kv=self._map_kv(context.map_enc.feat))
 
         def temporal_kv(layer_i: int, xs: Tensor, src: Tensor) -> tuple[Tensor, Tensor]:
             k, v = self.t_layers[layer_i].project_source(xs)
             return k[:, :, src], v[:, :, src]
 
-        x = self._decode(x, inp.pose, inp.valid, t_edges, temporal_kv, map_enc, group_size,
-                         {"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")})
+        x = self._layers(context.x, context.edges, temporal_kv, map_enc, context.group_size)
         return self._logits(x, inp.pose, inp.goal.unsqueeze(2), inp.goal_valid.unsqueeze(2))
 
+    def teacher_context(self, inp: PolicyInputs, map_enc: MapEncoding | None = None,
+                        group_size: int = 1) -> TeacherContext:
+        """Slot inputs, map encoding and edges of a teacher-forced pass over ``inp`` (see ``forward``)."""
+        if map_enc is None:
+            map_enc = self.encode_map(inp if group_size == 1 else inp.every(group_size))
+        x = self._slot_input(self.token_table(), inp.ttype.unsqueeze(-1), inp.token, inp.pose,
+                             _prev_pose(inp.pose), self._agent_cat(inp))
+        keep = self._keep(inp.valid)
+        slots = torch.arange(inp.num_slots, device=x.device)
+        t_edges = self._temporal_edges(inp.pose, keep, inp.pose, keep, slots)
+        edges = self._edges(inp.pose, inp.valid, t_edges, map_enc, group_size,
+                            {"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")})
+        return TeacherContext(x=x, edges=edges, map_enc=map_enc, group_size=group_size)
+
+    def context_frozen(self) -> bool:
+        """True when no parameter of the context modules (all but ``LAYER_MODULES``) is trained."""
+        return not any(p.requires_grad for name, mod in self.named_children() if name not in LAYER_MODULES
+                       for p in mod.parameters())
+
     # ---- incremental -------------------------------------------------------------------------
-    def begin(self, inp: PolicyInputs, group_size: int = 1,
-              map_enc: MapEncoding | None = None) -> tuple[Tensor, DecodeCache]:
+    def begin(self, inp: PolicyInputs, group_size: int = 1, map_enc: MapEncoding | None = None, *,
+              record: bool = False) -> tuple[Tensor, DecodeCache]:
         """Start G rollouts per scene from the two history slots.
 
         Returns logits [B*G, A, K] for slot 2 (rows b*G .. b*G+G-1 are scene b) and the cache.
         The map is encoded once per scene (or taken from ``map_enc``) and shared by its G rows.
+        ``record``: keep every decoded slot's inputs and edges for ``recorded_context``.
         """
         map_enc = map_enc if map_enc is not None else self.encode_map(inp)
         n, a = inp.num_scenes, inp.num_agents
@@ -190,9 +206,10 @@ class SmartPolicy(nn.Module):
             agent_cat=self._agent_cat(inp), goal=inp.goal, goal_valid=inp.goal_valid,
             pose=inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, 3),
             keep=torch.zeros(n, a, NUM_TOKEN_SLOTS, dtype=torch.bool, device=dev),
-            k_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)],
-            v_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner) for _ in range(layers)],
-            tables={"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")})
+            k_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner, dtype=self.dtype) for _ in range(layers)],
+            v_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner, dtype=self.dtype) for _ in range(layers)],
+            tables={"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")},
+            record=[] if record else None)
         # the history is the same for all G rollouts of a scene: decode it once, then copy
         logits = inp.pose.new_zeros(0)
         for s in range(NUM_HISTORY_SLOTS):
@@ -221,15 +238,23 @@ class SmartPolicy(nn.Module):
             cache.v_t[layer_i][:, :, t] = v[:, :, 0]
             return cache.k_t[layer_i][:, :, src], cache.v_t[layer_i][:, :, src]
 
-        x = self._decode(x, pose_d, valid_d, t_edges, temporal_kv, cache.map_enc, cache.group_size,
-                         cache.tables or {})
+        edges = self._edges(pose_d, valid_d, t_edges, cache.map_enc, cache.group_size, cache.tables or {})
+        if cache.record is not None:
+            cache.record.append(StepRecord(x=x, edges=edges, group_size=cache.group_size))
+        x = self._layers(x, edges, temporal_kv, cache.map_enc, cache.group_size)
         cache.t = t + 1
         return self._logits(x, pose_d, cache.goal.unsqueeze(2), cache.goal_valid.unsqueeze(2)).squeeze(2)
+
+    @staticmethod
+    def recorded_context(cache: DecodeCache) -> TeacherContext:
+        """The TeacherContext of the slots decoded so far (``begin(..., record=True)``): what
+        ``teacher_context`` of the same tokens and poses gives, without recomputing it."""
+        return context_from_record(cache)
 
     # ---- shared pieces -------------------------------------------------------------------------
     def _agent_cat(self, inp: PolicyInputs) -> Tensor:
         """[B, A, 1, h] kind + real-shape embedding, added inside the motion embedding."""
-        return (self.kind_emb(inp.kind) + self.shape_emb(inp.size)).unsqueeze(2)
+        return (self.kind_emb(inp.kind) + self.shape_emb(inp.size.to(self.dtype))).unsqueeze(2)
 
     def _keep(self, valid: Tensor) -> Tensor:
         """Training-time history dropping of (agent, slot) from the temporal graph."""
@@ -278,30 +303,33 @@ class SmartPolicy(nn.Module):
                        "a2a": (self.a2a_rel_emb, c.a2a_radius)}[name]
         return emb.tabulate([0.0, -math.pi, -math.pi], [radius, math.pi, math.pi], c.edge_table_size)
 
-    @staticmethod
-    def _edge_embedding(emb: FourierEmbedding, feat: Tensor, mask: Tensor,
+    def _edge_embedding(self, emb: FourierEmbedding, feat: Tensor, mask: Tensor,
                         table: FourierTable | None = None) -> Tensor:
         """Normalised relative embedding of edges: feat [..., n, D], mask [..., n] -> [..., n, h].
-        Where most neighbour slots are padding, only the real edges are embedded (zeros elsewhere)."""
-        if mask.numel() and float(mask.float().mean()) < _COMPACT_BELOW:
-            rel = normalize_rel(emb(feat[mask], table=table))
-            return rel.new_zeros(*mask.shape, rel.shape[-1]).index_put((mask,), rel)
-        return normalize_rel(emb(feat, table=table))
+        Where most neighbour slots are padding, only the real edges are embedded (zeros elsewhere).
+        With ``cfg.recompute_edges`` training recomputes the embedding MLPs in backward
+        (``recompute.embed_edges``: same values, far less memory)."""
+        from grbo.model.recompute import embed_edges
 
-    def _decode(self, x: Tensor, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor],
-                temporal_kv: Any, map_enc: MapEncoding, group_size: int,
-                tables: dict[str, FourierTable | None]) -> Tensor:
-        """All agent layers. x [R, A, T, h], pose [R, A, T, 3], valid [R, A, T], R = B*G rows
-        (rows of one scene contiguous). ``temporal_kv(layer, x, src)`` gives gathered temporal
-        keys/values [R, A, T, span, inner]; ``tables`` optional "pl2a" / "a2a" edge tables.
-        -> [R, A, T, h]."""
+        rc = self.cfg.recompute_edges
+        if mask.numel() and float(mask.float().mean()) < _COMPACT_BELOW:
+            rel = embed_edges(emb, feat[mask], table, recompute=rc)
+            return rel.new_zeros(*mask.shape, rel.shape[-1]).index_put((mask,), rel)
+        return embed_edges(emb, feat, table, recompute=rc)
+
+    def _edges(self, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor], map_enc: MapEncoding,
+               group_size: int, tables: dict[str, FourierTable | None]) -> Edges:
+        """Neighbourhoods and relative embeddings of R rows of agent slots: pose [R, A, T, 3],
+        valid [R, A, T] (rows of one scene contiguous, R = b * group_size), ``t_edges`` from
+        ``_temporal_edges``; ``tables`` optional "pl2a" / "a2a" edge tables."""
         c = self.cfg
-        r, a, t, h = x.shape
+        r, a, t = valid.shape
         b = r // group_size
         # map -> agent: queries of scene b are all its rows' agent slots, keys its map segments
         q_pose, q_valid = pose.reshape(b, -1, 3), valid.reshape(b, -1)
-        m_idx, m_mask = radius_neighbors(q_pose[..., :2], map_enc.pose[..., :2], c.pl2a_radius,
-                                         c.pl2a_max_neighbors, query_valid=q_valid, key_valid=map_enc.valid)
+        m_idx, m_mask = search_neighbors(q_pose[..., :2], map_enc.pose[..., :2], c.pl2a_radius,
+                                         c.pl2a_max_neighbors, query_valid=q_valid, key_valid=map_enc.valid,
+                                         grid=map_enc.grid)
         src = gather_rows(map_enc.pose, m_idx)
         m_feat = edge_features(src, q_pose.unsqueeze(-2))
         # agent <-> agent at the same slot and rollout row
@@ -312,18 +340,27 @@ class SmartPolicy(nn.Module):
         src = gather_rows(a_pose, a_idx)
         a_feat = edge_features(src, a_pose.unsqueeze(-2))
         t_src, t_mask, t_feat = t_edges
-        t_rel = self._edge_embedding(self.t_rel_emb, t_feat, t_mask)
-        m_rel = self._edge_embedding(self.pl2a_rel_emb, m_feat, m_mask, tables.get("pl2a"))
-        a_rel = self._edge_embedding(self.a2a_rel_emb, a_feat, a_mask, tables.get("a2a"))
-        for i in range(c.num_agent_layers):
-            k, v = temporal_kv(i, x, t_src)
-            x = self.t_layers[i](x, k, v, t_rel, t_mask)
+        return Edges(t_src=t_src, t_mask=t_mask, t_rel=self._edge_embedding(self.t_rel_emb, t_feat, t_mask),
+                     m_idx=m_idx, m_mask=m_mask,
+                     m_rel=self._edge_embedding(self.pl2a_rel_emb, m_feat, m_mask, tables.get("pl2a")),
+                     a_idx=a_idx, a_mask=a_mask,
+                     a_rel=self._edge_embedding(self.a2a_rel_emb, a_feat, a_mask, tables.get("a2a")))
+
+    def _layers(self, x: Tensor, e: Edges, temporal_kv: Any, map_enc: MapEncoding, group_size: int) -> Tensor:
+        """All agent layers. x [R, A, T, h] (R = b * group_size rows, rows of one scene contiguous);
+        ``temporal_kv(layer, x, src)`` gives gathered temporal keys/values [R, A, T, span, inner].
+        -> [R, A, T, h]."""
+        r, a, t, h = x.shape
+        b = r // group_size
+        for i in range(self.cfg.num_agent_layers):
+            k, v = temporal_kv(i, x, e.t_src)
+            x = self.t_layers[i](x, k, v, e.t_rel, e.t_mask)
             km, vm = map_enc.kv[i]
             xm = x.reshape(b, -1, h)
-            x = self.pl2a_layers[i](xm, gather_rows(km, m_idx), gather_rows(vm, m_idx), m_rel, m_mask)
+            x = self.pl2a_layers[i](xm, gather_rows(km, e.m_idx), gather_rows(vm, e.m_idx), e.m_rel, e.m_mask)
             xa = x.reshape(r, a, t, h).transpose(1, 2).reshape(r * t, a, h)
             k, v = self.a2a_layers[i].project_source(xa)
-            xa = self.a2a_layers[i](xa, gather_rows(k, a_idx), gather_rows(v, a_idx), a_rel, a_mask)
+            xa = self.a2a_layers[i](xa, gather_rows(k, e.a_idx), gather_rows(v, e.a_idx), e.a_rel, e.a_mask)
             x = xa.reshape(r, t, a, h).transpose(1, 2)
         return x
 
@@ -333,7 +370,7 @@ class SmartPolicy(nn.Module):
         if self.goal_emb is not None:
             rel = relative_pose_features(goal, pose[..., 2], pose[..., :2], pose[..., 2])[..., :2]
             x = x + masked_fill_rows(self.goal_emb(rel), goal_valid.expand(rel.shape[:-1]))
-        return self.head(x)
+        return self.head(x).float()
 
 
 def _expand_cache(cache: DecodeCache, g: int) -> DecodeCache:
@@ -343,7 +380,8 @@ def _expand_cache(cache: DecodeCache, g: int) -> DecodeCache:
         map_enc=cache.map_enc, group_size=cache.group_size * g, table=cache.table, ttype=rep(cache.ttype),
         agent_cat=rep(cache.agent_cat), goal=rep(cache.goal), goal_valid=rep(cache.goal_valid),
         pose=rep(cache.pose), keep=rep(cache.keep), k_t=[rep(k) for k in cache.k_t],
-        v_t=[rep(v) for v in cache.v_t], t=cache.t, tables=cache.tables)
+        v_t=[rep(v) for v in cache.v_t], t=cache.t, tables=cache.tables,
+        record=None if cache.record is None else [expand_record(r, g) for r in cache.record])
 
 
 def _prev_pose(pose: Tensor) -> Tensor:

@@ -83,3 +83,4 @@ class DecodeCache:
     v_t: list[Tensor]
     t: int = 0  # next slot to process
     tables: dict[str, FourierTable] | None = None  # edge-embedding tables (cfg.edge_table_size > 0)
+    record: list | None = None  # StepRecords of decoded slots (``begin(..., record=True)``), else None

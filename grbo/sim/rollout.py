@@ -55,6 +55,10 @@ class Rollout:
     inputs: Any  # the policy inputs of the B scenes (not expanded)
     scn: Scenario | None  # the B*G repeated scenes (None when run from inputs only)
     logits: Tensor | None = None  # [B*G, A, 16, K] when ``keep_logits``
+    # with ``record_context``: the TeacherContext of slots 0..16 of the decoded agents ``agents``
+    # [B*G, A'] (what re-scoring needs, see grbo.train.rollout_batch.scoring_view)
+    context: Any = None
+    agents: Tensor | None = None
 
 
 class RolloutEngine:
@@ -69,7 +73,7 @@ class RolloutEngine:
     """
 
     def __init__(self, *, with_grad: bool = False, keep_logits: bool = False,
-                 num_steps: int = NUM_FUTURE_TOKENS, precision: str = "fp32") -> None:
+                 num_steps: int = NUM_FUTURE_TOKENS, precision: str = "fp32", record_context: bool = False) -> None:
         if not 1 <= num_steps <= NUM_FUTURE_TOKENS:
             raise ValueError(f"num_steps={num_steps}: must be in 1..{NUM_FUTURE_TOKENS}")
         if precision not in PRECISIONS:
@@ -78,6 +82,8 @@ class RolloutEngine:
             raise ValueError("with_grad rollouts run in fp32 (the policy's own parameters)")
         self.with_grad, self.keep_logits, self.num_steps = with_grad, keep_logits, num_steps
         self.precision = precision
+        # keep the teacher-forcing context of the decoded slots (fp32 only: re-scoring is fp32)
+        self.record_context = record_context and precision == "fp32" and not with_grad
         self._cast: tuple[tuple, Any] | None = None  # (key of the source policy, its cast copy)
 
     def rollout(self, policy: Any, scn: Scenario | None, sampler: Sampler | str, group_size: int = 1, *,
@@ -109,6 +115,7 @@ class RolloutEngine:
             tgt, tgt_valid = _take(tgt, rows), _take(tgt_valid, rows)
         with torch.set_grad_enabled(self.with_grad):
             out = self._unroll(policy, sub, fn, g, gen, tgt, tgt_valid, map_enc)
+        context = out.pop("context", None)
         full = _static_outputs(inputs, g, self.num_steps, out)
         for key, val in out.items():
             if val is not None:
@@ -116,7 +123,8 @@ class RolloutEngine:
         full["pose"] = inputs.to_scene(full["pose_work"])
         full["traj"] = inputs.to_scene(full.pop("traj_work"))
         scn_g = scn.repeat_interleave(g) if scn is not None else None
-        return Rollout(**full, group_size=g, inputs=inputs, scn=scn_g)
+        return Rollout(**full, group_size=g, inputs=inputs, scn=scn_g, context=context,
+                       agents=rows if context is not None else None)
 
     def _in_precision(self, policy: Any, map_enc: Any) -> tuple[Any, Any]:
         """The policy (and a cached map encoding) in the engine's precision; the cast copy is kept
@@ -153,7 +161,8 @@ class RolloutEngine:
     def _unroll(self, policy: Any, inp: Any, sampler: Sampler, g: int, gen: torch.Generator | None,
                 target: Tensor | None, target_valid: Tensor | None, map_enc: Any) -> dict[str, Any]:
         rep = (lambda t: t.repeat_interleave(g, 0)) if g > 1 else (lambda t: t)
-        logits, cache = policy.begin(inp, g, map_enc)
+        record = self.record_context and self.num_steps == NUM_FUTURE_TOKENS and hasattr(policy, "recorded_context")
+        logits, cache = policy.begin(inp, g, map_enc, record=True) if record else policy.begin(inp, g, map_enc)
         n, a, k = logits.shape
         dev = logits.device
         traj_tab = policy.vocab.traj.to(device=dev, dtype=inp.pose.dtype)  # [3, K, 6, 3]
@@ -189,7 +198,8 @@ class RolloutEngine:
                     entropy=torch.stack(rec["entropy"], 2),
                     token_valid=active.unsqueeze(-1).expand(-1, -1, self.num_steps).clone(),
                     pose_work=torch.stack(rec["pose_work"], 2), traj_work=torch.cat(rec["traj"], 2),
-                    logits=torch.stack(rec["logits"], 2) if self.keep_logits else None)
+                    logits=torch.stack(rec["logits"], 2) if self.keep_logits else None,
+                    context=policy.recorded_context(cache) if record else None)
 
 
 def _relevant_agents(inp: Any) -> Tensor:

@@ -87,7 +87,7 @@ class RLMethodBase:
         with torch.no_grad():
             inputs = c.ro.inputs
             r_inputs = future_inputs(c.ro)
-            ctx = shared_context(self.policy, inputs, r_inputs, g)
+            ctx = shared_context(self.policy, inputs, r_inputs, g, c.ro)
             ref_scored, _ = score_tokens(self.ref, inputs, r_inputs, c.ro.tokens, g, context=ctx)
         batch = RLBatch(inputs=inputs, rollout_inputs=r_inputs, tokens=c.ro.tokens, mask=c.mask,
                         reward=reward, adv=adv, logp_ref=ref_scored.logp, rollout_logp=c.ro.logp, context=ctx)

@@ -141,7 +141,8 @@ class _Run:
         self.scenes = [_limit_agents(scenes[i], cfg.data.max_agents) for i in chosen]
         subset_ids = [ids[i] for i in chosen]
         self.method = method_class(cfg.method)(cfg, self.policy, self.ref, self.vocab,
-                                                    RolloutEngine(precision=cfg.rollout_precision))
+                                                    RolloutEngine(precision=cfg.rollout_precision,
+                                                                  record_context=True))
         prefixes = cfg.freeze if cfg.freeze is not None else self.method.default_freeze
         self.policy.requires_grad_(True)
         freeze_modules(self.policy, tuple(prefixes))

@@ -59,30 +59,58 @@ def score_tokens(policy: torch.nn.Module, inputs: Any, rollout_inputs: Any, toke
     scenes (the map is encoded once per scene and shared by its G rows); ``rollout_inputs``: the
     R-row inputs from ``future_inputs``; ``context``: a ``shared_context`` of them (then the
     map encoding and edge embeddings are not recomputed). Returns (Scored, logits [R, A, 16, K] if asked)."""
+    sub, idx = scoring_view(rollout_inputs)
     if context is not None:
-        logits = policy(rollout_inputs, context=context)[:, :, PRED].float()
+        logits = policy(sub, context=context)[:, :, PRED].float()
     else:
         enc = repeat_map_encoding(policy.encode_map(inputs), g)
-        logits = policy(rollout_inputs, map_enc=enc)[:, :, PRED].float()  # [R, A, 16, K]
+        logits = policy(sub, map_enc=enc)[:, :, PRED].float()  # [R, A', 16, K]
     logp_all = torch.log_softmax(logits, -1)
-    logp = logp_all.gather(-1, tokens.clamp(min=0).unsqueeze(-1)).squeeze(-1)
+    tok = tokens.gather(1, idx.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
+    logp = _scatter_agents(logp_all.gather(-1, tok.clamp(min=0).unsqueeze(-1)).squeeze(-1), idx, tokens.shape[1])
     with torch.no_grad():
-        entropy = -(logp_all.exp() * logp_all).sum(-1)
+        entropy = _scatter_agents(-(logp_all.exp() * logp_all).sum(-1), idx, tokens.shape[1])
+    if logits_out:
+        logits = _scatter_agents(logits, idx, tokens.shape[1])
     return Scored(logp=logp, entropy=entropy), (logits if logits_out else None)
 
 
-def shared_context(policy: torch.nn.Module, inputs: Any, rollout_inputs: Any, g: int) -> Any:
+def scoring_view(rollout_inputs: Any) -> tuple[Any, Tensor]:
+    """What re-scoring needs of the R-row inputs: slots 0..16 (the output at slot 17 predicts
+    nothing that was sampled, and by causality slot 17 changes no earlier output) and only the
+    agents with a valid slot among them (the others are in no neighbourhood: they change nothing).
+    -> (inputs [R, A', 17], agent indices [R, A'])."""
+    t = NUM_HISTORY_SLOTS + NUM_FUTURE_TOKENS - 1
+    cut = rollout_inputs.slots(t)
+    keep = cut.valid.any(-1) & cut.agent_mask
+    n = max(1, int(keep.sum(1).max()))
+    idx = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :n]
+    return cut.take_agents(idx), idx
+
+
+def _scatter_agents(part: Tensor, idx: Tensor, num_agents: int) -> Tensor:
+    """part [R, A', ...] at agent indices idx [R, A'] -> [R, A, ...] with zeros elsewhere."""
+    i = idx.reshape(*idx.shape, *([1] * (part.dim() - 2))).expand_as(part)
+    return part.new_zeros(part.shape[0], num_agents, *part.shape[2:]).scatter(1, i, part)
+
+
+def shared_context(policy: torch.nn.Module, inputs: Any, rollout_inputs: Any, g: int, ro: Any = None) -> Any:
     """The ``TeacherContext`` of the rollout rows (eval mode, no grad) when the policy's context
     modules are frozen (the default of every method: map encoder and input embeddings), else None.
     Frozen, they equal the reference's (both start from the same checkpoint), so the reference and
     every PPO epoch re-use one context: the map encoder and the per-edge Fourier embeddings run
-    once per batch instead of 1 + ppo_epochs times."""
+    once per batch instead of 1 + ppo_epochs times. A rollout ``ro`` drawn with
+    ``RolloutEngine(record_context=True)`` brings its context along: then nothing is recomputed."""
     if not hasattr(policy, "context_frozen") or not policy.context_frozen():
         return None
+    if ro is not None and getattr(ro, "context", None) is not None:
+        sub, idx = scoring_view(rollout_inputs)
+        if ro.agents is not None and torch.equal(idx, ro.agents) and ro.context.x.shape[2] == sub.num_slots:
+            return ro.context
     was_training = policy.training
     policy.eval()
     with torch.no_grad():
-        ctx = policy.teacher_context(rollout_inputs, repeat_map_encoding(policy.encode_map(inputs), g))
+        ctx = policy.teacher_context(scoring_view(rollout_inputs)[0], repeat_map_encoding(policy.encode_map(inputs), g))
     policy.train(was_training)
     return ctx
 
@@ -166,4 +194,4 @@ def entropy_norm(entropy: Tensor, mask: Tensor, vocab_size: int) -> float:
 
 __all__ = ["Collected", "PRED", "Scored", "categorical_entropy", "collect_rollouts", "entropy_norm",
            "future_inputs", "repeat_map_encoding", "rollout_stats", "rollout_valid_10hz", "score_tokens",
-           "shared_context"]
+           "scoring_view", "shared_context"]
