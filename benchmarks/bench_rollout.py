@@ -178,7 +178,8 @@ def _shares(prof: cProfile.Profile, total: float) -> dict[str, float]:
     """Share of CPU time in the main parts of a decoding step."""
     stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
     parts = {"fourier_edge_embeddings": ("embed.py", "forward"), "attention_layers": ("attention.py", "forward"),
-             "neighbour_search": ("attention.py", "radius_neighbors"), "gathers": ("attention.py", "gather_rows"),
+             "neighbour_search": ("attention.py", "radius_neighbors"),
+             "grid_neighbour_search": ("grid.py", "grid_radius_neighbors"), "gathers": ("attention.py", "gather_rows"),
              "sampling": ("top_k.py", "top_k"), "map_encoder": ("policy.py", "encode_map")}
     out = {}
     for name, (file, func) in parts.items():

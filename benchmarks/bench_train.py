@@ -1,11 +1,13 @@
 """Pre-training throughput (scenes/s) and peak memory for SMART-nano and -mini on 4-scene batches.
 
     .venv/bin/python benchmarks/bench_train.py --out benchmarks/results [--models nano mini]
-        [--steps 4] [--warmup 2] [--threads 2] [--data real|synth]
+        [--steps 4] [--warmup 2] [--threads 2] [--data real|synth] [--precision fp32 bf16]
 
 Each model trains in its own subprocess (so peak RSS is that model's alone) through the real path:
 ``grbo.train.loop.run_pretrain`` (Lightning loop, data loading, tokenization, forward, backward,
-AdamW, grad clipping). scenes/s = 4 / step period, median over the steps after ``--warmup``.
+AdamW, grad clipping). scenes/s = 4 / step period, median over the steps after ``--warmup``;
+every (model, precision) pair runs one after another in the same invocation (ratios side by side).
+``bf16`` is Lightning's bf16-mixed autocast (AMX matmuls on Sapphire Rapids CPUs).
 ``real`` uses the 17 WOMD scenes in ../shared/data/womd (what the CAT-K reference figures were
 measured on) with a 2048-token vocabulary built from them; ``synth`` uses generated scenes.
 Reference (issue 3): CAT-K SMART-nano ~0.5 scenes/s at 6.7 GB peak on this CPU (2 threads).
@@ -60,14 +62,15 @@ def worker(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     data = [f"data.train=[{args.paths}]", "data.synthetic=null"] if args.paths else \
         ["data.train=[]", "data.synthetic={num_scenes: 16, seed: 0}"]
-    out = Path(args.work) / f"run_{args.worker}"
+    out = Path(args.work) / f"run_{args.worker}_{args.precision[0]}"
     cfg = load_config(PretrainConfig, REPO / "configs" / "train" / "pretrain_nano.yaml", [
         f"model.preset={args.worker}", f"vocab={args.vocab}", *data, "data.in_memory=true",
         "data.num_workers=0", "data.batch_size=4", f"trainer.max_steps={args.warmup + args.steps}",
         "trainer.log_every=1", "trainer.checkpoint_every=100000", "trainer.progress_bar=false",
-        f"trainer.precision={args.precision}", f"trainer.out_dir={out}", "optim.warmup_steps=0"])
+        f"trainer.precision={args.precision[0]}", *args.set, f"trainer.out_dir={out}", "optim.warmup_steps=0"])
     if torch.cuda.is_available():
         torch.cuda.reset_peak_memory_stats()
+    load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     run_pretrain(cfg)
     wall = time.perf_counter() - t0
@@ -82,7 +85,8 @@ def worker(args: argparse.Namespace) -> None:
     res = {"model": args.worker, "parameters": params, "scenes_per_s": statistics.median(rates),
            "scenes_per_s_all": rates,
            "peak_rss_gb": rss_gb, "wall_s": wall, "device": "cuda" if torch.cuda.is_available() else "cpu",
-           "threads": args.threads, "precision": args.precision,
+           "threads": args.threads, "precision": args.precision[0],
+           "recompute_edges": cfg.model.recompute_edges, "load_average_1min_start": load_start,
            "load_average_1min_end": os.getloadavg()[0]}  # other processes on the machine skew CPU timings
     if torch.cuda.is_available():
         res["gpu"] = torch.cuda.get_device_name(0)
@@ -97,61 +101,89 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=4)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument("--precision", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     p.add_argument("--data", default="real" if SHARED.is_dir() else "synth", choices=["real", "synth"])
     p.add_argument("--worker", help=argparse.SUPPRESS)
     p.add_argument("--work", help=argparse.SUPPRESS)
     p.add_argument("--vocab", help=argparse.SUPPRESS)
     p.add_argument("--paths", default="", help=argparse.SUPPRESS)
+    p.add_argument("--set", nargs="*", default=[], help="extra key=value config overrides, e.g. "
+                   "model.recompute_edges=false")
+    p.add_argument("--malloc-mmap-threshold", type=int, default=0,
+                   help="bytes; glibc MALLOC_MMAP_THRESHOLD_ for the workers (0: glibc's dynamic default)")
+    p.add_argument("--baseline", action="store_true",
+                   help="also run nano fp32 with model.recompute_edges=false and the glibc default allocator")
     args = p.parse_args()
     if args.worker:
         worker(args)
         return
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
     vocab, paths = _vocab(args.data, work)
+    runs = [(m, prec, args.set, args.malloc_mmap_threshold, "current")
+            for m in args.models for prec in args.precision]
+    if args.baseline:  # the previous training path, side by side: edge intermediates stored, glibc default
+        runs.insert(0, ("nano", "fp32", [*args.set, "model.recompute_edges=false"], 0, "baseline"))
     results = []
-    for m in args.models:
-        cmd = [sys.executable, __file__, "--worker", m, "--work", str(work), "--vocab", str(vocab),
-               "--paths", ",".join(paths), "--steps", str(args.steps), "--warmup", str(args.warmup),
-               "--threads", str(args.threads), "--precision", args.precision]
-        env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)
-        line = [x for x in proc.stdout.splitlines() if x.startswith("BENCH ")]
-        if proc.returncode or not line:
-            raise SystemExit(f"bench worker {m} failed:\n{proc.stderr[-3000:]}")
-        results.append(json.loads(line[-1][6:]))
-        r = results[-1]
-        print(f"{m}: {r['scenes_per_s']:.3f} scenes/s, peak RSS {r['peak_rss_gb']:.2f} GB")
+    for m, prec, sets, mmap, variant in runs:
+        r = _run(args, work, vocab, paths, m, prec, sets, mmap)
+        r["variant"] = variant
+        results.append(r)
+        print(f"{m} {prec} {variant}: {r['scenes_per_s']:.3f} scenes/s, peak RSS {r['peak_rss_gb']:.2f} GB, "
+              f"load {r['load_average_1min_start']:.1f}-{r['load_average_1min_end']:.1f}", flush=True)
     write(Path(args.out), results, args)
+
+
+def _run(args: argparse.Namespace, work: Path, vocab: Path, paths: list[str], model: str, prec: str,
+         sets: list[str], mmap_threshold: int) -> dict:
+    """One worker subprocess -> its JSON figures. ``mmap_threshold`` > 0 fixes glibc's mmap
+    threshold (allocations above it are returned to the system when freed; 0: glibc default)."""
+    cmd = [sys.executable, __file__, "--worker", model, "--work", str(work), "--vocab", str(vocab),
+           "--paths", ",".join(paths), "--steps", str(args.steps), "--warmup", str(args.warmup),
+           "--threads", str(args.threads), "--precision", prec, "--set", *sets]
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    if mmap_threshold > 0:
+        env["MALLOC_MMAP_THRESHOLD_"] = str(mmap_threshold)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)
+    line = [x for x in proc.stdout.splitlines() if x.startswith("BENCH ")]
+    if proc.returncode or not line:
+        raise SystemExit(f"bench worker {model} {prec} failed:\n{proc.stderr[-3000:]}")
+    res = json.loads(line[-1][6:])
+    res.update(overrides=sets, malloc_mmap_threshold=mmap_threshold)
+    return res
 
 
 def write(out: Path, results: list[dict], args: argparse.Namespace) -> None:
     from grbo.fsutil import atomic_write_json, atomic_write_text
 
-    nano = next((r for r in results if r["model"] == "nano"), None)
+    for r in results:
+        r["vs_catk_nano"] = {"speedup": r["scenes_per_s"] / CATK_NANO["scenes_per_s"],
+                             "memory_ratio": r["peak_rss_gb"] / CATK_NANO["peak_gb"]}
     summary = {"benchmark": "pretrain throughput", "batch_scenes": 4, "data": args.data,
-               "steps": args.steps, "warmup": args.warmup,
+               "steps": args.steps, "warmup": args.warmup, "overrides": args.set,
                "machine": platform.processor() or platform.machine(),
-               "catk_reference_cpu": {"nano": CATK_NANO, "tiny": CATK_TINY}, "results": results}
-    if nano is not None:
-        summary["nano_vs_catk"] = {"speedup": nano["scenes_per_s"] / CATK_NANO["scenes_per_s"],
-                                   "memory_ratio": nano["peak_rss_gb"] / CATK_NANO["peak_gb"],
-                                   "target": "speedup >= 3 and memory_ratio <= 1/3"}
+               "catk_reference_cpu": {"nano": CATK_NANO, "tiny": CATK_TINY},
+               "target": "nano: speedup >= 3 and memory_ratio <= 1/3", "results": results}
     atomic_write_json(out / "bench_train.json", summary)
     lines = ["# Pre-training throughput (4-scene batches)", "",
-             f"data: {args.data}; {args.steps} timed steps after {args.warmup} warm-up; "
-             f"threads {args.threads}; precision {args.precision}", "",
-             "| model | device | scenes/s | peak RSS (GB) | peak GPU (GB) |", "|---|---|---|---|---|"]
+             f"data: {args.data}; {args.steps} timed steps after {args.warmup} warm-up (median); "
+             f"threads {args.threads}; overrides {args.set or 'none'}", "",
+             "| model | variant | precision | device | scenes/s | peak RSS (GB) | peak GPU (GB) | "
+             "load avg (start-end) | vs CAT-K nano: speed, memory |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        lines.append(f"| {r['model']} | {r.get('gpu', r['device'])} | {r['scenes_per_s']:.3f} | "
-                     f"{r['peak_rss_gb']:.2f} | {r.get('peak_gpu_gb', float('nan')):.2f} |")
-    lines.append("load average at the end of each run: "
-                 + ", ".join(f"{r['model']} {r.get('load_average_1min_end', float('nan')):.1f}" for r in results))
-    lines += ["", f"CAT-K reference (same CPU, nano): {CATK_NANO['scenes_per_s']} scenes/s, "
-              f"{CATK_NANO['peak_gb']} GB peak."]
-    if nano is not None:
-        lines.append(f"nano vs CAT-K: {summary['nano_vs_catk']['speedup']:.2f}x throughput, "
-                     f"{summary['nano_vs_catk']['memory_ratio']:.2f}x memory (target >= 3x, <= 0.33x).")
+        v = r["vs_catk_nano"]
+        lines.append(f"| {r['model']} | {r.get('variant', 'current')} | {r['precision']} | "
+                     f"{r.get('gpu', r['device'])} | {r['scenes_per_s']:.3f} | "
+                     f"{r['peak_rss_gb']:.2f} | {r.get('peak_gpu_gb', float('nan')):.2f} | "
+                     f"{r.get('load_average_1min_start', float('nan')):.1f}-"
+                     f"{r.get('load_average_1min_end', float('nan')):.1f} | "
+                     f"{v['speedup']:.2f}x, {v['memory_ratio']:.2f}x |")
+    lines += ["", f"CAT-K reference (same CPU, nano, fp32): {CATK_NANO['scenes_per_s']} scenes/s, "
+              f"{CATK_NANO['peak_gb']} GB peak; target for nano >= 3x throughput at <= 0.33x memory.",
+              "variant current: recompute_edges on (model default), glibc mmap threshold "
+              f"{args.malloc_mmap_threshold or 'default (dynamic)'}; baseline: recompute_edges=false, "
+              "glibc default allocator.",
+              "The machine has 2 cores shared with other jobs: a load average above the thread count "
+              "means the timings are slowed by them."]
     atomic_write_text(out / "bench_train.md", "\n".join(lines) + "\n")
 
 
