@@ -28,8 +28,10 @@ test-fast: venv
 demo: venv
 	$(VENV)/bin/grbo demo --out $(DEMO_OUT)
 
+REAL_DATA ?= $(wildcard ../shared/data/womd)
+
 reproduce: venv
-	$(VENV)/bin/grbo reproduce --profile small --out results/reproduce
+	$(VENV)/bin/grbo reproduce --profile small --out results/reproduce --workers 2 $(if $(REAL_DATA),--real-data $(REAL_DATA))
 
 reproduce-closed-loop: venv
 	$(VENV)/bin/grbo reproduce --profile closed-loop --out results/closed_loop
