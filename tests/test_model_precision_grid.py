@@ -35,6 +35,7 @@ def test_grid_search_finds_the_same_neighbours_as_the_full_search():
         assert i1.shape == i2.shape and torch.equal(m1.sum(-1), m2.sum(-1))
         assert int(m1.sum()) > 1000
         assert torch.allclose(_sorted_dists(queries, keys, i1, m1), _sorted_dists(queries, keys, i2, m2))
+        assert torch.equal(i1, i2) and torch.equal(m1, m2)  # ties broken alike: the very same lists
         d2 = _sorted_dists(queries, keys, i2, m2)
         assert float(d2.max()) <= radius
     # keys as queries, without themselves
@@ -45,6 +46,17 @@ def test_grid_search_finds_the_same_neighbours_as_the_full_search():
     own = torch.arange(n).view(1, n, 1)
     assert not bool(((i2 == own) & m2).any())
     assert torch.allclose(_sorted_dists(keys, keys, i1, m1), _sorted_dists(keys, keys, i2, m2))
+
+
+def test_equal_distances_are_broken_by_key_index_in_both_searches():
+    keys = torch.zeros(1, 700, 2)
+    keys[0, :, 0] = torch.arange(700) % 7  # 100 keys at each of 7 points
+    q = torch.tensor([[[0.2, 0.0]]])
+    ones = torch.ones(1, 700, dtype=torch.bool)
+    full = radius_neighbors(q, keys, 20.0, 10, query_valid=ones[:, :1], key_valid=ones)
+    grid = grid_radius_neighbors(q, keys, build_grid(keys, ones, 20.0), 20.0, 10, query_valid=ones[:, :1],
+                                 key_valid=ones)
+    assert full[0][0, 0].tolist() == grid[0][0, 0].tolist() == list(range(0, 70, 7))  # x = 0: lowest ids
 
 
 def test_grid_handles_degenerate_key_sets():

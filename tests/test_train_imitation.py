@@ -67,7 +67,7 @@ OVERFIT = ["model.num_map_layers=1", "model.num_agent_layers=2", "model.num_freq
            "optim.lr=5e-3", "trainer.max_steps=40"]
 
 
-# Measured (CPU, seed 0): loss 4.8 -> 1.73 and accuracy 0.00 -> 0.58 over the 40 steps.
+# Measured (CPU, seed 0): loss 4.8 -> 1.84 and accuracy 0.00 -> 0.547 over the 40 steps.
 LOSS_BOUND, ACC_BOUND = 2.0, 0.53
 
 

@@ -46,14 +46,22 @@ def radius_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighb
         if exclude_self:
             rows = torch.arange(start, start + qs.shape[1], device=d2.device)
             bad = bad | (rows.unsqueeze(1) == torch.arange(n_keys, device=d2.device)).unsqueeze(0)
-        d2 = d2.masked_fill(bad, float("inf"))
-        val, idx = d2.topk(n, dim=-1, largest=False, sorted=True)
+        keys = torch.arange(n_keys, device=d2.device).expand_as(d2)
+        val, idx = tie_broken(d2.masked_fill(bad, float("inf")), keys).topk(n, dim=-1, largest=False, sorted=True)
         ok = torch.isfinite(val)
         idx_parts.append(idx.masked_fill(~ok, 0))
         mask_parts.append(ok)
     idx, mask = torch.cat(idx_parts, 1), torch.cat(mask_parts, 1)
     used = max(1, int(mask.sum(-1).max())) if mask.numel() else 1
     return idx[..., :used], mask[..., :used]
+
+
+def tie_broken(d2: Tensor, key_index: Tensor) -> Tensor:
+    """Squared distances [..., N] (float32, inf = excluded) as float64 sort keys that order equal
+    distances by key index (lower first) and distinct float32 distances as before, so that the
+    nearest-n choice is the same whatever the search (full or grid) and the candidate order."""
+    d = d2.double()
+    return d + (d + 1e-30) * key_index.to(torch.float64) * 2.0 ** -40
 
 
 def gather_rows(values: Tensor, idx: Tensor) -> Tensor:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from grbo.model.attention import radius_neighbors
+from grbo.model.attention import radius_neighbors, tie_broken
 
 MAX_CELLS = 1 << 20  # per scene; a wider key spread falls back to the full search
 _SLACK = 1.001  # cells a hair wider than the radius: float rounding never hides a neighbour
@@ -116,7 +116,8 @@ def grid_radius_neighbors(query_xy: Tensor, key_xy: Tensor, grid: GridIndex, rad
         if exclude_self:
             rows = torch.arange(start, start + qs.shape[1], device=d2.device).view(1, -1, 1)
             bad = bad | (cand == rows)
-        val, pos = d2.masked_fill(bad, float("inf")).topk(n, dim=-1, largest=False, sorted=True)
+        val, pos = tie_broken(d2.masked_fill(bad, float("inf")), cand.clamp(min=0)).topk(
+            n, dim=-1, largest=False, sorted=True)
         ok = torch.isfinite(val)
         idx_parts.append(cand.gather(-1, pos).masked_fill(~ok, 0))
         mask_parts.append(ok)

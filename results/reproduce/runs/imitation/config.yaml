@@ -21,7 +21,7 @@ model:
   edge_table_size: 0
 data:
   train:
-  - /tmp/repro/results/reproduce/data/train.tfrecord
+  - /tmp/reproB/results/reproduce/data/train.tfrecord
   val: []
   synthetic: null
   in_memory: true
@@ -54,5 +54,5 @@ trainer:
   checkpoint_every: 100
   val_every: 0
   seed: 0
-  out_dir: /tmp/repro/results/reproduce/runs/imitation
+  out_dir: /tmp/reproB/results/reproduce/runs/imitation
   progress_bar: true

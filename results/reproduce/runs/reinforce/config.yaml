@@ -3,7 +3,7 @@ seed: 0
 device: cpu
 data:
   train:
-  - /tmp/repro/results/reproduce/data/train.tfrecord
+  - /tmp/reproB/results/reproduce/data/train.tfrecord
   synthetic: null
   subset: 0.1
   subset_seed: 0
@@ -34,11 +34,11 @@ eps_low: 0.2
 eps_high: 0.4
 normalize_std: false
 label_smoothing: 0.0
-epochs: 2
-effective_batch: 4
+epochs: 8
+effective_batch: 2
 micro_batch: 2
 ppo_epochs: 3
-lr: 0.0003
+lr: 0.002
 lr_schedule: cosine
 lr_final_ratio: 0.05
 lr_warmup: 0
