@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from grbo.constants import CURRENT_INDEX, NUM_HISTORY_SLOTS, AgentKind
+from grbo.data.agent_rows import take_agent_rows
 from grbo.data.scenario import Scenario
 from grbo.geometry import to_local, to_scene, wrap_angle
 
@@ -76,10 +77,7 @@ class PolicyInputs:
     def take_agents(self, idx: Tensor) -> PolicyInputs:
         """Agents ``idx`` [B, A'] (int64 per scene) of every scene, in that order."""
         def take(name: str, t: Tensor) -> Tensor:
-            if name.startswith("map_") or name == "origin":
-                return t
-            i = idx.reshape(*idx.shape, *([1] * (t.dim() - 2))).expand(*idx.shape, *t.shape[2:])
-            return t.gather(1, i)
+            return t if name.startswith("map_") or name == "origin" else take_agent_rows(t, idx)
         return PolicyInputs(**{f.name: take(f.name, getattr(self, f.name)) for f in fields(self)})
 
     def _map(self, fn: Any) -> PolicyInputs:

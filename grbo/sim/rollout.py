@@ -32,6 +32,7 @@ from grbo.constants import (
     NUM_TOKEN_TYPES,
     STEPS_PER_TOKEN,
 )
+from grbo.data.agent_rows import agents_first, put_agent_rows, take_agent_rows
 from grbo.data.scenario import Scenario
 from grbo.geometry import rotate, wrap_angle
 from grbo.sampling.base import Sampler, StepContext, bind
@@ -112,14 +113,14 @@ class RolloutEngine:
         sub = inputs.take_agents(idx)
         rows = idx.repeat_interleave(g, 0)  # [B*G, A']
         if tgt is not None:
-            tgt, tgt_valid = _take(tgt, rows), _take(tgt_valid, rows)
+            tgt, tgt_valid = take_agent_rows(tgt, rows), take_agent_rows(tgt_valid, rows)
         with torch.set_grad_enabled(self.with_grad):
             out = self._unroll(policy, sub, fn, g, gen, tgt, tgt_valid, map_enc)
         context = out.pop("context", None)
         full = _static_outputs(inputs, g, self.num_steps, out)
         for key, val in out.items():
             if val is not None:
-                full[key] = _put(full[key], rows, val)
+                full[key] = put_agent_rows(full[key], rows, val)
         full["pose"] = inputs.to_scene(full["pose_work"])
         full["traj"] = inputs.to_scene(full.pop("traj_work"))
         scn_g = scn.repeat_interleave(g) if scn is not None else None
@@ -205,22 +206,7 @@ class RolloutEngine:
 def _relevant_agents(inp: Any) -> Tensor:
     """[B, A'] indices of the agents that are simulated or have a valid history slot (only they
     can influence anything), first in their original order, padded with other agents."""
-    rel = (inp.sim_mask | inp.valid[:, :, :NUM_HISTORY_SLOTS].any(-1)) & inp.agent_mask
-    n = max(1, int(rel.sum(1).max()))
-    order = torch.argsort((~rel).to(torch.int8), dim=1, stable=True)
-    return order[:, :n]
-
-
-def _take(t: Tensor, rows: Tensor) -> Tensor:
-    """t [N, A, ...] -> [N, A', ...] at agent indices rows [N, A']."""
-    i = rows.reshape(*rows.shape, *([1] * (t.dim() - 2))).expand(*rows.shape, *t.shape[2:])
-    return t.gather(1, i)
-
-
-def _put(full: Tensor, rows: Tensor, part: Tensor) -> Tensor:
-    """Scatter part [N, A', ...] into full [N, A, ...] at agent indices rows [N, A']."""
-    i = rows.reshape(*rows.shape, *([1] * (part.dim() - 2))).expand_as(part)
-    return full.scatter(1, i, part.to(full.dtype))
+    return agents_first((inp.sim_mask | inp.valid[:, :, :NUM_HISTORY_SLOTS].any(-1)) & inp.agent_mask)
 
 
 def _static_outputs(inp: Any, g: int, steps: int, like: dict[str, Any]) -> dict[str, Any]:

@@ -27,12 +27,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from grbo.model.state import LAYER_MODULES
 from grbo.train.posttrain_config import PosttrainConfig
 from grbo.train.rl_losses import grbo_objective, group_advantages, k3_kl, nested_mean
 from grbo.train.rollout_batch import collect_rollouts, future_inputs, rollout_stats, score_tokens, shared_context
 
-# Parameters CAT-K fine-tunes (reference section 3.5); everything else is frozen by default.
-TRAINABLE_DEFAULT = ("t_layers", "pl2a_layers", "a2a_layers", "head", "goal_emb")
+# Parameters CAT-K fine-tunes (reference section 3.5): the agent layers and the head, i.e. the
+# modules after a TeacherContext; everything else is frozen by default.
+TRAINABLE_DEFAULT = LAYER_MODULES
 
 
 def default_freeze(policy: torch.nn.Module) -> tuple[str, ...]:

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from grbo.constants import NUM_FUTURE_TOKENS, NUM_HISTORY_SLOTS, STEPS_PER_TOKEN
+from grbo.data.agent_rows import agents_first, put_agent_rows, take_agent_rows
 from grbo.train.rewards import RewardTerms, compute_rewards
 from grbo.train.rl_losses import categorical_entropy
 
@@ -66,7 +67,7 @@ def score_tokens(policy: torch.nn.Module, inputs: Any, rollout_inputs: Any, toke
         enc = repeat_map_encoding(policy.encode_map(inputs), g)
         logits = policy(sub, map_enc=enc)[:, :, PRED].float()  # [R, A', 16, K]
     logp_all = torch.log_softmax(logits, -1)
-    tok = tokens.gather(1, idx.unsqueeze(-1).expand(-1, -1, tokens.shape[-1]))
+    tok = take_agent_rows(tokens, idx)
     logp = _scatter_agents(logp_all.gather(-1, tok.clamp(min=0).unsqueeze(-1)).squeeze(-1), idx, tokens.shape[1])
     with torch.no_grad():
         entropy = _scatter_agents(-(logp_all.exp() * logp_all).sum(-1), idx, tokens.shape[1])
@@ -82,16 +83,13 @@ def scoring_view(rollout_inputs: Any) -> tuple[Any, Tensor]:
     -> (inputs [R, A', 17], agent indices [R, A'])."""
     t = NUM_HISTORY_SLOTS + NUM_FUTURE_TOKENS - 1
     cut = rollout_inputs.slots(t)
-    keep = cut.valid.any(-1) & cut.agent_mask
-    n = max(1, int(keep.sum(1).max()))
-    idx = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :n]
+    idx = agents_first(cut.valid.any(-1) & cut.agent_mask)
     return cut.take_agents(idx), idx
 
 
 def _scatter_agents(part: Tensor, idx: Tensor, num_agents: int) -> Tensor:
     """part [R, A', ...] at agent indices idx [R, A'] -> [R, A, ...] with zeros elsewhere."""
-    i = idx.reshape(*idx.shape, *([1] * (part.dim() - 2))).expand_as(part)
-    return part.new_zeros(part.shape[0], num_agents, *part.shape[2:]).scatter(1, i, part)
+    return put_agent_rows(part.new_zeros(part.shape[0], num_agents, *part.shape[2:]), idx, part)
 
 
 def shared_context(policy: torch.nn.Module, inputs: Any, rollout_inputs: Any, g: int, ro: Any = None) -> Any:
@@ -103,14 +101,14 @@ def shared_context(policy: torch.nn.Module, inputs: Any, rollout_inputs: Any, g:
     ``RolloutEngine(record_context=True)`` brings its context along: then nothing is recomputed."""
     if not hasattr(policy, "context_frozen") or not policy.context_frozen():
         return None
-    if ro is not None and getattr(ro, "context", None) is not None:
-        sub, idx = scoring_view(rollout_inputs)
-        if ro.agents is not None and torch.equal(idx, ro.agents) and ro.context.x.shape[2] == sub.num_slots:
-            return ro.context
+    sub, idx = scoring_view(rollout_inputs)
+    recorded = getattr(ro, "context", None)
+    if recorded is not None and torch.equal(idx, ro.agents) and recorded.x.shape[2] == sub.num_slots:
+        return recorded
     was_training = policy.training
     policy.eval()
     with torch.no_grad():
-        ctx = policy.teacher_context(scoring_view(rollout_inputs)[0], repeat_map_encoding(policy.encode_map(inputs), g))
+        ctx = policy.teacher_context(sub, repeat_map_encoding(policy.encode_map(inputs), g))
     policy.train(was_training)
     return ctx
 
