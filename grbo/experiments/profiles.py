@@ -28,15 +28,16 @@ PROFILES: dict[str, Profile] = {
         name="small", train_scenes=100, val_scenes=20,
         pretrain_overrides=("trainer.max_steps=200",),
         # Post-training scaled down for 2 CPU cores (the paper's objective and G, beta, eps kept).
-        # The 10% subset is 10 scenes; 2 scenes per iteration x 3 PPO epochs x 8 passes = 120
-        # optimiser steps per method (the committed 2 passes of 4 scenes at lr 3e-4, ~18 steps,
+        # The 10% subset is 10 scenes; 2 scenes per iteration x 3 PPO epochs x 10 passes (the paper's
+        # epochs=10; 8 until the third session) = 150 optimiser steps per method (the first committed
+        # 2 passes of 4 scenes at lr 3e-4, ~18 steps,
         # moved the collision rate by -2.5%). lr 2e-3 for the RL methods: Adam's step size sets
-        # how far ~120 steps get; probes (docs/reproduce.md) gave -11% (lr 1e-3) and -23% (lr 2e-3)
+        # how far ~150 steps get; probes (docs/reproduce.md) gave -11% (lr 1e-3) and -23% (lr 2e-3)
         # validation collisions after 30 steps, realism up in both. CAT-K gets the same scenes,
         # iterations and optimiser steps at its own supervised lr (3e-4, pipeline_catk.yaml).
-        posttrain_overrides={"grbo": ("epochs=8", "effective_batch=2", "lr=2e-3"),
-                             "reinforce": ("epochs=8", "effective_batch=2", "lr=2e-3"),
-                             "catk": ("epochs=8", "effective_batch=2")},
+        posttrain_overrides={"grbo": ("epochs=10", "effective_batch=2", "lr=2e-3"),
+                             "reinforce": ("epochs=10", "effective_batch=2", "lr=2e-3"),
+                             "catk": ("epochs=10", "effective_batch=2")},
         methods=("catk", "reinforce", "grbo", "catk+grbo"), rollouts=32, safety_fraction=0.1, gif_scenes=2,
         real_methods=("imitation", "grbo")),
 }
