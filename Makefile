@@ -34,7 +34,7 @@ reproduce: venv
 	$(VENV)/bin/grbo reproduce --profile small --out results/reproduce --workers 2 $(if $(REAL_DATA),--real-data $(REAL_DATA))
 
 reproduce-closed-loop: venv
-	$(VENV)/bin/grbo reproduce --profile closed-loop --out results/closed_loop
+	$(VENV)/bin/grbo reproduce --profile closed-loop --out results/closed_loop $(if $(REAL_DATA),--real-data $(REAL_DATA))
 
 bench: venv
 	$(PY) benchmarks/run_all.py --out benchmarks/results
