@@ -19,6 +19,12 @@ from grbo.data.synth.checks import (
     overlap_share,
     vehicle_speeds,
 )
+from grbo.sim.offroad import (
+    box_distance_to_road_edge,
+    is_offroad,
+    road_edges_from_map,
+    signed_distance_to_road_edges,
+)
 
 NUM_SCENES = 40
 
@@ -134,6 +140,30 @@ def test_log_overlap_share_below_half_percent(scenes):
         h, n = overlap_share(scn)
         hit, total = hit + h, total + n
     assert hit / total < 0.005, f"{hit} of {total} agents overlap another"
+
+
+def _road_edges(scn):
+    mp = scn.map
+    return road_edges_from_map(mp.points[0], mp.kind[0], mp.start[0], mp.length[0], mp.valid[0])
+
+
+def test_road_edges_keep_the_road_on_their_left(scenes):
+    """WOSAC's winding (road on the left of every edge): lane centrelines lie on the road and the
+    logged vehicles drive on it. With the left kerbs wound the wrong way 43% of lane points and
+    78% of vehicles were off-road; real WOMD scenes: 0% of lane points."""
+    lane_off = lane_n = veh_off = veh_n = 0
+    for scn in scenes[:12]:
+        mp, a, edges = scn.map, scn.agents, _road_edges(scn)
+        lanes = (mp.valid[0] & (mp.kind[0] == MapKind.LANE)).nonzero()[:, 0].tolist()
+        pts = torch.cat([mp.points[0, int(mp.start[0, i]):int(mp.start[0, i] + mp.length[0, i])] for i in lanes])
+        d = signed_distance_to_road_edges(pts, edges)
+        lane_off, lane_n = lane_off + int((d > 0).sum()), lane_n + len(d)
+        for i in (a.sim_mask[0] & (a.kind[0] == AgentKind.VEHICLE)).nonzero()[:, 0].tolist():
+            v = a.valid[0, i]
+            dist = box_distance_to_road_edge(a.xyz[0, i], a.heading[0, i], a.size[0, i], edges, v)
+            veh_off, veh_n = veh_off + bool(is_offroad(dist)[v].any()), veh_n + 1
+    assert lane_off / lane_n < 0.01, f"{lane_off} of {lane_n} lane points off-road"
+    assert veh_off / veh_n < 0.08, f"{veh_off} of {veh_n} logged vehicles leave the road"
 
 
 def test_overlap_check_detects_a_crash():

@@ -216,8 +216,12 @@ def _add_lines_and_edges(net: Network) -> None:
         u = np.array([np.cos(a.angle), np.sin(a.angle)])
         throat = np.stack([u * net.core_radius, a.ref[0]])
         full = np.concatenate([resample(throat, 1.0)[:-1], a.ref])
-        for off in _edge_offsets(a):
-            _add(net, MapKind.ROAD_EDGE, RoadEdgeType.BOUNDARY, resample(offset(full, off), MAP_STEP))
+        # WOSAC winds road edges with the road on their left: the right kerb runs outwards, the
+        # left kerb back towards the junction (the kerb returns below then close the boundary
+        # counter-clockwise around the road)
+        left, right = _edge_offsets(a)
+        _add(net, MapKind.ROAD_EDGE, RoadEdgeType.BOUNDARY, resample(offset(full, left), MAP_STEP)[::-1].copy())
+        _add(net, MapKind.ROAD_EDGE, RoadEdgeType.BOUNDARY, resample(offset(full, right), MAP_STEP))
     # Kerb returns between angularly adjacent arms (a's left kerb to the next arm's right kerb).
     for ii in range(len(order)):
         a, b = net.arms[order[ii]], net.arms[order[(ii + 1) % len(order)]]
