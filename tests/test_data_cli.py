@@ -26,6 +26,7 @@ def test_info_and_stats(capsys):
     assert main(["data", "stats", str(WOMD / "wod_*.tfrecord"), "--json"]) == 0
     st = json.loads(capsys.readouterr().out)
     assert st["num_scenes"] == 2 and st["num_agents"] == 83 + 257
+    assert st["log_offroad_share_vehicles"] == pytest.approx(26 / 259, abs=1e-4)  # parked cars, driveways
 
 
 @needs_womd

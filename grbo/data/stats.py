@@ -13,6 +13,8 @@ Definitions (all on logged, valid steps; an agent is a real track with at least 
 - ``log_collision_share``: share of agents whose box overlaps another valid agent's box at some
   step (separating-axis test, touching boxes do not overlap), also by kind (in real logs mostly
   pedestrians walking in groups);
+- ``log_offroad_share_vehicles``: share of vehicles whose box is off the road (WOSAC's signed
+  distance to the road edges > 0) at some logged step (real logs: parked cars, driveways);
 - ``map_features``: polylines per scene by MapKind (mean) and in total.
 """
 
@@ -113,7 +115,25 @@ def _scene(scn: Scenario) -> dict:
             minlength=len(AgentKind),
         ),
         "map": np.bincount(mk.numpy(), minlength=len(MapKind)),
+        "offroad": _offroad_vehicles(scn, keep),
     }
+
+
+def _offroad_vehicles(scn: Scenario, keep: Tensor) -> tuple[int, int]:
+    """(vehicles whose box is off-road at some valid step by WOSAC's signed distance, vehicles)
+    among the kept agents of a B = 1 scene; (0, 0) for a map without road edges."""
+    from grbo.sim.offroad import box_distance_to_road_edge, is_offroad, road_edges_from_map
+
+    ag, mp = scn.agents, scn.map
+    veh = keep & (ag.kind[0] == AgentKind.VEHICLE)
+    try:
+        edges = road_edges_from_map(mp.points[0], mp.kind[0], mp.start[0], mp.length[0], mp.valid[0])
+    except ValueError:
+        return 0, 0
+    valid = ag.valid[0][veh]  # [V, T]
+    size = ag.size[0][veh][:, None].expand(-1, valid.shape[1], -1)
+    dist = box_distance_to_road_edge(ag.xyz[0][veh], ag.heading[0][veh], size, edges, valid)
+    return int((is_offroad(dist) & valid).any(1).sum()), int(veh.sum())
 
 
 def _dist(x: np.ndarray, qs: tuple[int, ...]) -> dict:
@@ -135,6 +155,7 @@ def scene_stats(scenes: Iterable[Scenario]) -> dict:
     maps = np.stack([p["map"] for p in per])
     turns = np.sum([p["turns"] for p in per], 0)
     collide = np.sum([p["collide"] for p in per], 0)
+    offroad = np.sum([p["offroad"] for p in per], 0)  # [off-road vehicles, vehicles]
 
     def per_scene(x: np.ndarray) -> dict:
         return {
@@ -171,6 +192,8 @@ def scene_stats(scenes: Iterable[Scenario]) -> dict:
         "log_collision_share_by_kind": {
             name: round(float(collide[k] / max(counts[:, k].sum(), 1)), 4) for k, name in enumerate(_KINDS)
         },
+        # vehicles whose box leaves the road (WOSAC signed distance > 0) at some logged step
+        "log_offroad_share_vehicles": round(float(offroad[0] / max(offroad[1], 1)), 4),
         "map_features": {
             "per_scene_mean": {name: round(float(maps[:, k].mean()), 2) for k, name in enumerate(_MAP_KINDS)},
             "total": {name: int(maps[:, k].sum()) for k, name in enumerate(_MAP_KINDS)},
@@ -201,6 +224,7 @@ def format_stats(stats: dict) -> str:
     )
     by_kind = ", ".join(f"{k} {v:.2%}" for k, v in stats["log_collision_share_by_kind"].items())
     lines.append(f"log collision share: {stats['log_collision_share']:.2%} of agents ({by_kind})")
+    lines.append(f"logged vehicles off the road at some step: {stats['log_offroad_share_vehicles']:.1%}")
     mf = stats["map_features"]
     lines.append(
         "map features per scene (mean): " + ", ".join(f"{k} {v:g}" for k, v in mf["per_scene_mean"].items())
