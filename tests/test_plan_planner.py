@@ -80,7 +80,10 @@ def _consistency(strategy: str, seed: int) -> float:
     scn = four_way_scene("straight")
     res = ClosedLoopPlanner(EngineSource(pol, k=8), SimStepCost(), cfg).run(scn, seed=seed)
     assert res.steps == 80
-    return episode_metrics(scn, res, strategy=strategy, scene_type="straight", seed=seed).consistency
+    m = episode_metrics(scn, res, strategy=strategy, scene_type="straight", seed=seed)
+    # steps 1..15 have a warm start; Warm-K draws only Warm-K plans, Top-K none
+    assert m.warm_chosen == {"warmk": 1.0, "topk": 0.0}[strategy]
+    return m.consistency
 
 
 def test_warm_k_plans_are_more_consistent_than_top_k_on_fixed_seeds():

@@ -28,6 +28,8 @@ def test_study_writes_summary_table_csv_and_gif(tmp_path):
     assert len(rows) == 8 and all(SCHEMA <= set(r) for r in rows)
     assert {(r["scenes"], r["seeds"]) for r in rows} == {(1, 2)}
     assert all(0.0 <= r["progress_mean"] <= 1.0 and r["accel_mean"] > 0 for r in rows)
+    warm = {r["strategy"]: r["warm_chosen_share"] for r in rows}
+    assert warm["topk"] == 0.0 and 0.0 <= warm["hybrid"] <= 1.0  # share of steps won by a Warm-K plan
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     assert on_disk["rows"] == rows and on_disk["config"]["strategies"] == list(cfg.strategies)
     with open(tmp_path / "per_scene.csv") as f:
@@ -44,10 +46,10 @@ def test_table_reports_change_against_top_k():
              "scenes": 3, "seeds": 2},
             {"strategy": "hybrid", "scene_type": "straight", "progress_mean": 0.6, "progress_std": 0.05,
              "accel_mean": 1.0, "accel_std": 0.2, "collision_rate": 0.0, "consistency_mean": None,
-             "scenes": 3, "seeds": 2}]
+             "scenes": 3, "seeds": 2, "offroad_rate": 0.125, "warm_chosen_share": 0.6}]
     table = markdown_table(rows)
     assert "| 50.0 ± 10.0 | 2.00 ± 0.50 | 25.0 | 1.50 |" in table
-    assert "| +20.0% | -50.0% |" in table and "n/a" in table
+    assert "| +20.0% | -50.0% | 12.5 | 60.0 |" in table and "n/a" in table
 
 
 def test_strategy_names():

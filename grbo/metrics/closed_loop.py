@@ -105,6 +105,7 @@ class SceneMetrics:
     offroad: bool
     consistency: float
     replan_s: float  # mean wall time per replanning step, seconds
+    warm_chosen: float = math.nan  # share of replanning steps whose chosen plan was a Warm-K rollout
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -121,7 +122,8 @@ def aggregate(rows: Iterable[SceneMetrics]) -> list[dict]:
     """Group per-scene rows by (strategy, scene_type) and average over scenes and seeds.
 
     Returns rows ``{strategy, scene_type, progress_mean, progress_std, accel_mean, accel_std,
-    collision_rate, offroad_rate, consistency_mean, consistency_std, replan_s, scenes, seeds, n}``.
+    collision_rate, offroad_rate, consistency_mean, consistency_std, replan_s, warm_chosen_share,
+    scenes, seeds, n}`` (``warm_chosen_share``: how often the chosen plan was a Warm-K rollout; 0 for Top-K).
     """
     groups: dict[tuple[str, str], list[SceneMetrics]] = {}
     for r in rows:
@@ -138,6 +140,7 @@ def aggregate(rows: Iterable[SceneMetrics]) -> list[dict]:
             "offroad_rate": _mean_std([float(r.offroad) for r in rs])[0],
             "consistency_mean": cm, "consistency_std": cs,
             "replan_s": _mean_std([r.replan_s for r in rs])[0],
+            "warm_chosen_share": _mean_std([r.warm_chosen for r in rs])[0],
             "scenes": len({r.scenario_id for r in rs}), "seeds": len({r.seed for r in rs}), "n": len(rs),
         })
     return out

@@ -99,4 +99,12 @@ def episode_metrics(scn: Scenario, res: PlanResult, *, strategy: str, scene_type
         progress=prog, accel=float(mean_abs_accel(res.xyz[e, CURRENT_INDEX - 1 :, :2])),
         collision=bool(executed_collision(res, size).any()), offroad=executed_offroad(scn, res),
         consistency=float(plan_consistency(res.plans[..., :2], STEPS_PER_TOKEN)),
-        replan_s=float(res.replan_s.mean()))
+        replan_s=float(res.replan_s.mean()),
+        warm_chosen=_warm_chosen(res))
+
+
+def _warm_chosen(res: PlanResult) -> float:
+    """Share of the replanning steps with a warm start (T_w > 0) whose chosen plan came from the
+    Warm-K set; NaN when no step had one."""
+    steps = res.t_warm > 0
+    return float(res.chosen_warm[steps].float().mean()) if bool(steps.any()) else float("nan")

@@ -152,7 +152,7 @@ def summary_rows(rows: Sequence[SceneMetrics]) -> list[dict]:
     """``aggregate`` rows in the summary.json schema (plus off-road, consistency std, timing)."""
     keys = ("strategy", "scene_type", "progress_mean", "progress_std", "accel_mean", "accel_std",
             "collision_rate", "consistency_mean", "scenes", "seeds", "offroad_rate", "consistency_std",
-            "replan_s", "n")
+            "replan_s", "warm_chosen_share", "n")
     return [{k: _clean(r[k]) for k in keys} for r in aggregate(rows)]
 
 
@@ -162,10 +162,11 @@ def _clean(v: Any) -> Any:
 
 def markdown_table(summary: Sequence[dict], baseline: str = "topk") -> str:
     """The paper's table: per scene type, each strategy's progress, acceleration, collisions
-    (mean +- std over scenes and seeds), consistency, and the change against ``baseline``."""
+    (mean +- std over scenes and seeds), consistency, the change against ``baseline``, then
+    off-road and how often the chosen plan was a Warm-K rollout (when the rows have them)."""
     lines = ["| scene | strategy | progress (%) | mean abs. accel. (m/s^2) | collision (%) | "
-             "plan consistency (m) | vs Top-K: progress | vs Top-K: accel. |",
-             "|---|---|---|---|---|---|---|---|"]
+             "plan consistency (m) | vs Top-K: progress | vs Top-K: accel. | off-road (%) | Warm-K chosen (%) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for st in sorted({r["scene_type"] for r in summary}):
         group = [r for r in summary if r["scene_type"] == st]
         base = next((r for r in group if r["strategy"] == baseline), None)
@@ -180,12 +181,17 @@ def markdown_table(summary: Sequence[dict], baseline: str = "topk") -> str:
                 f"| {st} ({r['scenes']} scenes x {r['seeds']} seeds) | {name} | "
                 f"{100 * r['progress_mean']:.1f} ± {100 * r['progress_std']:.1f} | "
                 f"{r['accel_mean']:.2f} ± {r['accel_std']:.2f} | {100 * r['collision_rate']:.1f} | "
-                f"{_fmt(r['consistency_mean'])} | {rel_p} | {rel_a} |")
+                f"{_fmt(r['consistency_mean'])} | {rel_p} | {rel_a} | {_pct(r.get('offroad_rate'))} | "
+                f"{_pct(r.get('warm_chosen_share'))} |")
     return "\n".join(lines) + "\n"
 
 
 def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.2f}"
+
+
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{100 * v:.1f}"
 
 
 def write_outputs(out_dir: str | Path, rows: Sequence[SceneMetrics], config: dict,
