@@ -9,10 +9,10 @@ from typing import Any
 
 from grbo.experiments.pipeline import Pipeline, Profile, _config_path
 
-# 800 steps of 4 scenes (~1 h on one CPU core, ~50 passes over the 64 scenes); the yaml's 1500 are
-# for a machine with more cores
+# 400 steps of 4 scenes (~25 passes over the 64 scenes; ~1 h on one shared CPU core at ~8 s a
+# step); the yaml's 1500 are for a machine with more cores
 CLOSED_LOOP = Profile(name="closed-loop", train_scenes=64, val_scenes=0,
-                      pretrain_overrides=("trainer.max_steps=800",), methods=())
+                      pretrain_overrides=("trainer.max_steps=400",), methods=())
 
 
 def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: str = "cpu",
