@@ -3,7 +3,7 @@ seed: 0
 device: cpu
 data:
   train:
-  - /tmp/reproB/results/reproduce/data/train.tfrecord
+  - /work/runs/reproduce_s3/data/train.tfrecord
   synthetic: null
   subset: 0.1
   subset_seed: 0
@@ -29,12 +29,13 @@ sampler: top_k
 top_k: 48
 temperature: 1.0
 catk_k: 32
+rollout_precision: fp32
 beta: 0.1
 eps_low: 0.2
 eps_high: 0.4
 normalize_std: false
 label_smoothing: 0.0
-epochs: 8
+epochs: 10
 effective_batch: 2
 micro_batch: 2
 ppo_epochs: 3

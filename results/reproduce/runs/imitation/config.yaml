@@ -19,9 +19,10 @@ model:
   use_goal: false
   map_shape_points: 11
   edge_table_size: 0
+  recompute_edges: true
 data:
   train:
-  - /tmp/reproB/results/reproduce/data/train.tfrecord
+  - /work/runs/reproduce_s3/data/train.tfrecord
   val: []
   synthetic: null
   in_memory: true
@@ -54,5 +55,5 @@ trainer:
   checkpoint_every: 100
   val_every: 0
   seed: 0
-  out_dir: /tmp/reproB/results/reproduce/runs/imitation
+  out_dir: /work/runs/reproduce_s3/runs/imitation
   progress_bar: true
