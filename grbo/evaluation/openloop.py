@@ -167,4 +167,6 @@ def evaluate_checkpoint(checkpoint: str | Path, scenes: list[Scenario], *, worke
             bar.set_postfix(coll=f"{np.mean([r['collision_rate'] for r in rows]):.3f}",
                             rmm=f"{np.mean([r['realism_meta_metric'] for r in rows]):.4f}")
         bar.close()
+        pool.close()  # let the workers exit on their own: terminate() leaves their semaphores behind
+        pool.join()
     return rows
