@@ -22,7 +22,7 @@ from grbo.data.synth.checks import (
 from grbo.sim.offroad import (
     box_distance_to_road_edge,
     is_offroad,
-    road_edges_from_map,
+    scene_road_edges,
     signed_distance_to_road_edges,
 )
 
@@ -142,18 +142,13 @@ def test_log_overlap_share_below_half_percent(scenes):
     assert hit / total < 0.005, f"{hit} of {total} agents overlap another"
 
 
-def _road_edges(scn):
-    mp = scn.map
-    return road_edges_from_map(mp.points[0], mp.kind[0], mp.start[0], mp.length[0], mp.valid[0])
-
-
 def test_road_edges_keep_the_road_on_their_left(scenes):
     """WOSAC's winding (road on the left of every edge): lane centrelines lie on the road and the
     logged vehicles drive on it. With the left kerbs wound the wrong way 43% of lane points and
     78% of vehicles were off-road; real WOMD scenes: 0% of lane points."""
     lane_off = lane_n = veh_off = veh_n = 0
     for scn in scenes[:12]:
-        mp, a, edges = scn.map, scn.agents, _road_edges(scn)
+        mp, a, edges = scn.map, scn.agents, scene_road_edges(scn.map)
         lanes = (mp.valid[0] & (mp.kind[0] == MapKind.LANE)).nonzero()[:, 0].tolist()
         pts = torch.cat([mp.points[0, int(mp.start[0, i]):int(mp.start[0, i] + mp.length[0, i])] for i in lanes])
         d = signed_distance_to_road_edges(pts, edges)

@@ -122,13 +122,12 @@ def _scene(scn: Scenario) -> dict:
 def _offroad_vehicles(scn: Scenario, keep: Tensor) -> tuple[int, int]:
     """(vehicles whose box is off-road at some valid step by WOSAC's signed distance, vehicles)
     among the kept agents of a B = 1 scene; (0, 0) for a map without road edges."""
-    from grbo.sim.offroad import box_distance_to_road_edge, is_offroad, road_edges_from_map
+    from grbo.sim.offroad import box_distance_to_road_edge, is_offroad, scene_road_edges
 
-    ag, mp = scn.agents, scn.map
+    ag = scn.agents
     veh = keep & (ag.kind[0] == AgentKind.VEHICLE)
-    try:
-        edges = road_edges_from_map(mp.points[0], mp.kind[0], mp.start[0], mp.length[0], mp.valid[0])
-    except ValueError:
+    edges = scene_road_edges(scn.map)
+    if edges is None:
         return 0, 0
     valid = ag.valid[0][veh]  # [V, T]
     size = ag.size[0][veh][:, None].expand(-1, valid.shape[1], -1)

@@ -19,12 +19,12 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-from grbo.constants import CURRENT_INDEX, DT, NUM_FUTURE_STEPS, MapKind
+from grbo.constants import CURRENT_INDEX, DT, NUM_FUTURE_STEPS
 from grbo.data.scenario import Scenario
 from grbo.errors import DataError
 from grbo.metrics.interaction import distance_to_nearest_object, time_to_collision
 from grbo.sim.kinematics import kinematic_features
-from grbo.sim.offroad import RoadEdges, box_distance_to_road_edge, road_edges_from_map
+from grbo.sim.offroad import RoadEdges, box_distance_to_road_edge, scene_road_edges
 from grbo.sim.signals import TrafficLightMap, red_light_violations, traffic_light_map_from_scenario
 
 H = CURRENT_INDEX + 1  # history steps, current included
@@ -80,13 +80,7 @@ def prepare_context(scn: Scenario, b: int = 0, device: torch.device | str | None
         raise DataError(f"scenario {scn.scenario_id[b]}: no SDC or tracks_to_predict among the sim agents")
     ids = a.object_id[b, sim]
     ev = ev[torch.argsort(ids[ev])]
-    m = scn.map
-    has_edges = bool(((m.kind[b] == MapKind.ROAD_EDGE) & m.valid[b] & (m.length[b] >= 2)).any())
-    edges = (
-        road_edges_from_map(m.points[b], m.kind[b], m.start[b], m.length[b], m.valid[b])
-        if has_edges
-        else None
-    )
+    edges = scene_road_edges(scn.map, b)
     dev = device if device is not None else scn.device
     return WosacContext(
         scn.scenario_id[b],

@@ -24,7 +24,7 @@ from grbo.metrics.closed_loop import (
 )
 from grbo.plan.planner import Candidates, PlanResult
 from grbo.sim.collision import any_overlap, boxes_overlap
-from grbo.sim.offroad import box_distance_to_road_edge, is_offroad, road_edges_from_map
+from grbo.sim.offroad import box_distance_to_road_edge, is_offroad, scene_road_edges
 
 
 class SimStepCost:
@@ -72,10 +72,8 @@ def executed_collision(res: PlanResult, size: Tensor) -> Tensor:
 def executed_offroad(scn: Scenario, res: PlanResult) -> bool:
     """Whether the ego's box leaves the road (WOSAC signed distance > 0) at any executed step
     11..90; False for a map without road edges."""
-    mp = scn.map
-    try:
-        edges = road_edges_from_map(mp.points[0], mp.kind[0], mp.start[0], mp.length[0], mp.valid[0])
-    except ValueError:
+    edges = scene_road_edges(scn.map)
+    if edges is None:
         return False
     e, sl = res.ego, slice(CURRENT_INDEX + 1, None)
     xyz = res.xyz[e, sl].clone()

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from grbo.constants import MapKind
+from grbo.data.scenario import MapPolylines
 from grbo.sim.polyline import ChunkIndex, build_chunks, nearest_segment
 
 Z_STRETCH = 3.0
@@ -91,6 +92,15 @@ def road_edges_from_map(
     pts = points.detach().cpu()
     polys = [pts[int(start[i]) : int(start[i]) + int(length[i])] for i in sel]
     return road_edges_from_polylines(polys)
+
+
+def scene_road_edges(mp: MapPolylines, b: int = 0) -> RoadEdges | None:
+    """The road edges of scene ``b`` of a batch's ``MapPolylines``; None when it has no road edge
+    with at least 2 points (off-road is then undefined)."""
+    try:
+        return road_edges_from_map(mp.points[b], mp.kind[b], mp.start[b], mp.length[b], mp.valid[b])
+    except ValueError:
+        return None
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:

@@ -93,7 +93,7 @@ def offroad_any_step(traj: Tensor, valid: Tensor, scn, group_size: int) -> Tenso
     without road edges has no off-road agents.
     """
     from grbo.constants import CURRENT_INDEX
-    from grbo.sim.offroad import box_distance_to_road_edge, is_offroad, road_edges_from_map
+    from grbo.sim.offroad import box_distance_to_road_edge, is_offroad, scene_road_edges
 
     agents, mp = scn.agents, scn.map
     z = agents.xyz[:, :, CURRENT_INDEX, 2:3].unsqueeze(2).expand(*traj.shape[:3], 1)
@@ -102,9 +102,8 @@ def offroad_any_step(traj: Tensor, valid: Tensor, scn, group_size: int) -> Tenso
     off = torch.zeros(valid.shape, dtype=torch.bool, device=traj.device)
     for b in range(traj.shape[0] // group_size):  # one road-edge index per scene, not per rollout
         r0 = b * group_size
-        try:
-            edges = road_edges_from_map(mp.points[r0], mp.kind[r0], mp.start[r0], mp.length[r0], mp.valid[r0])
-        except ValueError:
+        edges = scene_road_edges(mp, r0)
+        if edges is None:
             continue
         rows = slice(r0, r0 + group_size)
         dist = box_distance_to_road_edge(xyz[rows], traj[rows, ..., 2], size[rows], edges.to(traj.device),
