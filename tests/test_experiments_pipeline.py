@@ -1,5 +1,6 @@
 """The demo / reproduce pipeline end to end on the smoke profile (tiny model, a few scenes)."""
 
+import dataclasses
 import json
 
 import pytest
@@ -12,7 +13,8 @@ pytestmark = pytest.mark.slow
 
 def test_smoke_pipeline_writes_every_artifact_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
-    res = Pipeline(get_profile("smoke"), out).run()
+    profile = dataclasses.replace(get_profile("smoke"), beta_sweep=(0.5,))
+    res = Pipeline(profile, out).run()
     summary = json.loads((out / "summary.json").read_text())
     rows = {(r["method"], r["split"]): r for r in summary["rows"]}
     assert set(rows) == {("imitation", "val"), ("grbo", "val"), ("imitation", "safety_critical"),
@@ -25,8 +27,16 @@ def test_smoke_pipeline_writes_every_artifact_and_resumes(tmp_path, capsys):
     assert "| imitation |" in tables and "| grbo |" in tables and "safety-critical" in tables
     assert res["gifs"] and all((out / "rollouts").glob("*.gif"))
     assert any(p.suffix == ".png" for p in (out / "curves").iterdir())
+    # the beta sweep: the main GRBO run (beta 0.1) and the sweep run, evaluated on val, tabled, plotted
+    sweep = summary["beta_sweep"]
+    assert [(p["beta"], p["default"]) for p in sweep] == [(0.1, True), (0.5, False)]
+    assert sweep[0]["collision_rate"] == pytest.approx(rows[("grbo", "val")]["collision_rate"])
+    assert all(0.0 < p["realism_meta_metric"] < 1.0 and p["scenes"] == 3 for p in sweep)
+    assert "Beta sweep" in tables and "| 0.5 |" in tables and "| 0.1 (default) |" in tables
+    assert (out / "curves" / "beta_sweep.png").stat().st_size > 1000
+    assert (out / "runs" / "grbo_beta0.5" / "config.yaml").read_text().count("beta: 0.5") == 1
     # a second run resumes: every stage is skipped
     capsys.readouterr()
-    Pipeline(get_profile("smoke"), out).run()
+    Pipeline(profile, out).run()
     log = capsys.readouterr().out
-    assert log.count("skipped") == 6 and "running" not in log
+    assert log.count("skipped") == 8 and "running" not in log

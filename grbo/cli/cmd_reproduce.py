@@ -20,6 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--real-data", default=None, help="real WOMD scenes to evaluate too (e.g. ../shared/data/womd)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--workers", type=int, default=2, help="evaluation processes over scenes (CPU)")
+    p.add_argument("--others", choices=("policy", "log"), default="policy",
+                   help="closed-loop profile: the other agents are reactive sim agents driven by the policy "
+                        "(default) or replay the log")
     p.set_defaults(func=run)
 
 
@@ -28,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
         from grbo.experiments.closed_loop import reproduce_closed_loop
 
         out = Path(args.out or "results/closed_loop")
-        reproduce_closed_loop(out, real_data=args.real_data, device=args.device)
+        reproduce_closed_loop(out, real_data=args.real_data, device=args.device, others=args.others)
         print((out / "table.md").read_text())
         return 0
     from grbo.experiments.pipeline import Pipeline

@@ -17,12 +17,13 @@ CLOSED_LOOP = Profile(name="closed-loop", train_scenes=64, val_scenes=0,
 
 def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: str = "cpu",
                           synthetic_per_type: int = 4, synthetic_seed: int = 100, study_cfg: Any = None,
-                          profile: Profile = CLOSED_LOOP) -> dict[str, Any]:
+                          profile: Profile = CLOSED_LOOP, others: str = "policy") -> dict[str, Any]:
     """Run (or resume) the closed-loop study into ``out``; returns the stage record. Defaults:
-    3 seeds, agents cropped to 30 m around the ego (CPU time), the paper's Top-K vs hybrid."""
+    3 seeds, agents cropped to 30 m around the ego (CPU time), the paper's Top-K vs hybrid;
+    ``others``: "policy" (reactive sim agents) or "log" (log replay), when ``study_cfg`` is None."""
     from grbo.plan.study import StudyConfig
 
-    cfg = study_cfg if study_cfg is not None else StudyConfig(seeds=(0, 1, 2), crop_radius=30.0)
+    cfg = study_cfg if study_cfg is not None else StudyConfig(seeds=(0, 1, 2), crop_radius=30.0, others=others)
     pipe = Pipeline(profile, out, device=device)
 
     def pretrain() -> dict[str, Any]:

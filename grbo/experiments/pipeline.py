@@ -38,6 +38,13 @@ class Profile:
     eval_seed: int = 0
     gif_scenes: int = 1
     real_methods: tuple[str, ...] | None = None  # methods also evaluated on --real-data (None: all)
+    # extra GRBO runs from the imitation model at these KL weights, evaluated on val (the beta trade-off)
+    beta_sweep: tuple[float, ...] = ()
+
+
+def sweep_name(beta: float) -> str:
+    """Run / stage name of the beta-sweep GRBO run with KL weight ``beta`` (e.g. ``grbo_beta0.03``)."""
+    return f"grbo_beta{beta:g}"
 
 
 def _log(msg: str) -> None:
@@ -90,15 +97,18 @@ class Pipeline:
         res = run_pretrain(cfg, resume=(self.out / "runs" / "imitation" / "checkpoints" / "last.ckpt").exists())
         return {"checkpoint": str(res.policy_path), "metrics": res.metrics, "steps": res.global_step}
 
-    def posttrain(self, method: str, init: str, data: dict[str, Any]) -> dict[str, Any]:
+    def posttrain(self, method: str, init: str, data: dict[str, Any], extra: tuple[str, ...] = (),
+                  run: str | None = None) -> dict[str, Any]:
+        """Post-train ``method`` ("grbo", "catk+grbo", ...) from ``init`` into ``runs/<run>`` (default:
+        the method's name); ``extra`` overrides go last (the beta sweep's ``beta=...``)."""
         from grbo.train.config import load_config
         from grbo.train.posttrain import posttrain
         from grbo.train.posttrain_config import PosttrainConfig
 
         base = method.split("+")[-1]
-        run_dir = self.out / "runs" / method.replace("+", "_")
+        run_dir = self.out / "runs" / (run or method.replace("+", "_"))
         overrides = [f"method={base}", f"data.train=[{data['train']}]",
-                     *self.p.posttrain_overrides.get(base, ()), *self.p.posttrain_overrides.get(method, ())]
+                     *self.p.posttrain_overrides.get(base, ()), *self.p.posttrain_overrides.get(method, ()), *extra]
         cfg = load_config(PosttrainConfig, _config_path(f"configs/experiment/pipeline_{base}.yaml"), overrides)
         res = posttrain(cfg, init, run_dir, resume=(run_dir / "checkpoints" / "last.pt").exists())
         return {"checkpoint": str(res.checkpoint), "run_dir": str(run_dir), "last": res.last_row}
@@ -137,7 +147,14 @@ class Pipeline:
                     continue
                 res = self.stage(f"eval_{m}_{split}", lambda m=m, s=split, p=path: self.evaluate(m, ckpts[m], s, p))
                 evals[(m, split)] = res["per_scene"]
-        return self.stage("report", lambda: write_report(self.out, self.p, ckpts, evals, data))
+        sweep: dict[float, list[dict[str, Any]]] = {}
+        for beta in self.p.beta_sweep:
+            name = sweep_name(beta)
+            ck = self.stage(f"posttrain_{name}", lambda b=beta, n=name: self.posttrain(
+                "grbo", ckpts["imitation"], data, extra=(f"beta={b}",), run=n))["checkpoint"]
+            sweep[beta] = self.stage(f"eval_{name}_val", lambda n=name, c=ck: self.evaluate(
+                n, c, "val", data["val"]))["per_scene"]
+        return self.stage("report", lambda: write_report(self.out, self.p, ckpts, evals, data, sweep))
 
 
 def _config_path(rel: str) -> Path:

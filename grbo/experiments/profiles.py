@@ -39,7 +39,9 @@ PROFILES: dict[str, Profile] = {
                              "reinforce": ("epochs=10", "effective_batch=2", "lr=2e-3"),
                              "catk": ("epochs=10", "effective_batch=2")},
         methods=("catk", "reinforce", "grbo", "catk+grbo"), rollouts=32, safety_fraction=0.1, gif_scenes=2,
-        real_methods=("imitation", "grbo")),
+        real_methods=("imitation", "grbo"),
+        # the paper's beta trade-off: GRBO at smaller and larger KL weights than the default 0.1
+        beta_sweep=(0.01, 0.03, 0.3)),
 }
 
 

@@ -28,7 +28,9 @@ def split_rows(evals: dict[tuple[str, str], list[dict[str, Any]]], fraction: flo
 
 
 def write_report(out: Path, profile: Any, ckpts: dict[str, str], evals: dict[tuple[str, str], list[dict[str, Any]]],
-                 data: dict[str, Any]) -> dict[str, Any]:
+                 data: dict[str, Any], sweep: dict[float, list[dict[str, Any]]] | None = None) -> dict[str, Any]:
+    """Tables, ``summary.json``, curves and GIFs of a pipeline run; ``sweep``: per-scene val rows of
+    the beta-sweep GRBO runs by beta (``Profile.beta_sweep``), tabled and plotted with the GRBO row."""
     from grbo.experiments.pipeline import METHOD_ORDER, profile_dict
 
     evals, chosen = split_rows(evals, profile.safety_fraction)
@@ -46,15 +48,64 @@ def write_report(out: Path, profile: Any, ckpts: dict[str, str], evals: dict[tup
                          ("collision_rate", "realism_meta_metric", "kinematic", "interactive", "map_based")},
                          "scenes": int(agg["scenes"]), "rollouts": profile.rollouts, "seed": profile.eval_seed})
     summary = {"rows": rows, "config": profile_dict(profile), "checkpoints": ckpts, "data": data}
+    figures = []
+    if sweep and ("grbo", "val") in evals:
+        points = beta_points(evals, sweep, profile)
+        summary["beta_sweep"] = points
+        tables.append(beta_table(points, aggregate(evals[("imitation", "val")])))
+        figures.append(_beta_figure(out, points))
     atomic_write_json(out / "summary.json", summary)
     header = (f"# grbo {profile.name} reproduction\n\nWOSAC 2025 metrics, {profile.rollouts} rollouts per scene, "
               f"top-k {profile.eval_k}, evaluation seed {profile.eval_seed}. Relative change against the "
               f"imitation row in brackets.\n\n")
     atomic_write_text(out / "tables.md", header + "\n".join(tables))
-    figures = _curves(out, ckpts)
+    figures = _curves(out, ckpts) + figures
     gifs = _gifs(out, profile, ckpts, data, chosen)
     return {"tables": str(out / "tables.md"), "summary": str(out / "summary.json"),
             "figures": [str(f) for f in figures], "gifs": [str(g) for g in gifs]}
+
+
+def beta_points(evals: dict[tuple[str, str], list[dict[str, Any]]], sweep: dict[float, list[dict[str, Any]]],
+                profile: Any) -> list[dict[str, Any]]:
+    """One point per KL weight (the main GRBO run at its configured beta plus the sweep runs), sorted
+    by beta: beta, val collision rate, realism meta-metric and its parts, scenes."""
+    from grbo.experiments.pipeline import _config_path
+    from grbo.train.config import load_config
+    from grbo.train.posttrain_config import PosttrainConfig
+
+    base = load_config(PosttrainConfig, _config_path("configs/experiment/pipeline_grbo.yaml"),
+                       list(profile.posttrain_overrides.get("grbo", ()))).beta
+    runs = {float(base): evals[("grbo", "val")], **{float(b): rows for b, rows in sweep.items()}}
+    keys = ("collision_rate", "realism_meta_metric", "kinematic", "interactive", "map_based")
+    points = []
+    for beta in sorted(runs):
+        agg = aggregate(runs[beta])
+        points.append({"beta": beta, **{k: float(agg[k]) for k in keys}, "scenes": int(agg["scenes"]),
+                       "default": beta == float(base)})
+    return points
+
+
+def beta_table(points: list[dict[str, Any]], baseline: dict[str, float]) -> str:
+    """Markdown table of the beta sweep with relative changes against the imitation model."""
+    lines = ["### Beta sweep (GRBO from the imitation model, validation)", "",
+             "| beta | Collision rate | Realism meta-metric | Interactive | Map-based | Kinematic |",
+             "|---|---|---|---|---|---|"]
+    for p in points:
+        cells = [f"{p['beta']:g}" + (" (default)" if p["default"] else "")]
+        for k in ("collision_rate", "realism_meta_metric", "interactive", "map_based", "kinematic"):
+            rel = 100.0 * (p[k] - baseline[k]) / baseline[k] if baseline.get(k) else float("nan")
+            cells.append(f"{p[k]:.4f} ({rel:+.1f}%)")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", f"{points[0]['scenes']} scenes; relative change against the imitation model"]
+    return "\n".join(lines) + "\n"
+
+
+def _beta_figure(out: Path, points: list[dict[str, Any]]) -> Path:
+    from grbo.viz.curves import beta_sweep_figure, save_figure
+
+    pts = [{"beta": p["beta"], "collision": p["collision_rate"], "realism": p["realism_meta_metric"],
+            "name": f"beta={p['beta']:g}"} for p in points]
+    return save_figure(beta_sweep_figure(pts, evaluated=True), out / "curves" / "beta_sweep.png")
 
 
 def _curves(out: Path, ckpts: dict[str, str]) -> list[Path]:

@@ -153,37 +153,39 @@ def _last(run: RunLog, name: str, tail: int = 5) -> float:
 
 
 def beta_sweep_points(runs: list[RunLog]) -> tuple[list[dict[str, float]], bool]:
-    """(points, evaluated): one point per run with its beta, collision and realism.
+    """(points, evaluated): one point per GRBO run (``method: grbo`` in its config) with its beta,
+    collision and realism; other methods are left out (their beta means nothing).
 
-    With evaluation results for every run, collision = evaluated collision rate and realism =
+    With evaluation results for every such run, collision = evaluated collision rate and realism =
     realism meta-metric; otherwise training proxies: the mean of the last 5 logged rollout
     collision rates and the KL to the reference (lower KL = closer to the imitation model).
     """
+    runs = [r for r in runs if r.config.get("method") == "grbo"]
     evals = [find_eval_result(r.path) for r in runs]
     evaluated = all(e is not None for e in evals) and bool(runs)
     points = []
     for run, ev in zip(runs, evals):
-        beta = float(run.config.get("beta", math.nan)) if run.config else math.nan
+        beta = float(run.config.get("beta", math.nan))
         if evaluated:
             points.append({"beta": beta, "collision": ev["collision_rate"],
-                           "realism": ev["realism_meta_metric"],
-                           "name": run.name})
+                           "realism": ev["realism_meta_metric"], "name": run.name})
         else:
             points.append({"beta": beta, "collision": _last(run, "rollout/collision_rate"),
                            "realism": _last(run, "train/kl"), "name": run.name})
     return points, evaluated
 
 
-def beta_sweep_figure(runs: list[RunLog]) -> Figure:
-    """Collision vs realism, one labelled point per beta (the paper's trade-off)."""
-    points, evaluated = beta_sweep_points(runs)
-    points.sort(key=lambda p: (math.isnan(p["beta"]), p["beta"]))
+def beta_sweep_figure(points: list[dict[str, Any]], evaluated: bool) -> Figure:
+    """Collision vs realism, one labelled point per run ({"beta", "collision", "realism", "name"});
+    the points are joined in order of beta when every beta is different (a sweep)."""
+    points = sorted(points, key=lambda p: (math.isnan(p["beta"]), p["beta"]))
     fig, ax = plt.subplots(figsize=(5.2, 4), dpi=110)
     xs = [p["realism"] for p in points]
     ys = [p["collision"] for p in points]
-    ax.plot(xs, ys, "-o", color="tab:blue", alpha=0.8)
+    distinct = len({p["beta"] for p in points}) == len(points)
+    ax.plot(xs, ys, "-o" if distinct else "o", color="tab:blue", alpha=0.8)
     for p in points:
-        label = f"beta={p['beta']:g}" if not math.isnan(p["beta"]) else p["name"]
+        label = f"beta={p['beta']:g}" if distinct else f"{p['name']} (beta={p['beta']:g})"
         ax.annotate(label, (p["realism"], p["collision"]), textcoords="offset points", xytext=(5, 4),
                     fontsize=8)
     if evaluated:
@@ -207,13 +209,15 @@ def save_figure(fig: Figure, path: str | Path) -> Path:
 
 
 def plot_runs(run_dirs: list[str | Path], out_dir: str | Path, smooth: int = 1) -> list[Path]:
-    """Every curve PNG (``<metric>.png``, ``overview.png``) and, for 2+ runs, ``beta_sweep.png``."""
+    """Every curve PNG (``<metric>.png``, ``overview.png``) and, for GRBO runs with 2+ different
+    betas, ``beta_sweep.png``."""
     runs = [read_run(d) for d in run_dirs]
     out = Path(out_dir)
     metrics = metric_names(runs)
     written = [save_figure(curve_figure(runs, m, smooth), out / f"{m.replace('/', '_')}.png")
                for m in metrics]
     written.append(save_figure(overview_figure(runs, metrics, smooth), out / "overview.png"))
-    if len(runs) > 1:
-        written.append(save_figure(beta_sweep_figure(runs), out / "beta_sweep.png"))
+    points, evaluated = beta_sweep_points(runs)
+    if len({p["beta"] for p in points}) > 1:
+        written.append(save_figure(beta_sweep_figure(points, evaluated), out / "beta_sweep.png"))
     return written
