@@ -13,7 +13,7 @@ pytestmark = pytest.mark.slow
 
 def test_smoke_pipeline_writes_every_artifact_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
-    profile = dataclasses.replace(get_profile("smoke"), beta_sweep=(0.5,))
+    profile = dataclasses.replace(get_profile("smoke"), beta_sweep=(0.5,), grbo_seeds=(1,))
     res = Pipeline(profile, out).run()
     summary = json.loads((out / "summary.json").read_text())
     rows = {(r["method"], r["split"]): r for r in summary["rows"]}
@@ -35,8 +35,13 @@ def test_smoke_pipeline_writes_every_artifact_and_resumes(tmp_path, capsys):
     assert "Beta sweep" in tables and "| 0.5 |" in tables and "| 0.1 (default) |" in tables
     assert (out / "curves" / "beta_sweep.png").stat().st_size > 1000
     assert (out / "runs" / "grbo_beta0.5" / "config.yaml").read_text().count("beta: 0.5") == 1
+    # a second training seed of the GRBO row, with the spread over both
+    seeds = summary["grbo_seeds"]
+    assert [(p["seed"], p["default"]) for p in seeds] == [(0, True), (1, False)]
+    assert "seed: 1" in (out / "runs" / "grbo_seed1" / "config.yaml").read_text()
+    assert "| mean +- std (2 runs) |" in tables
     # a second run resumes: every stage is skipped
     capsys.readouterr()
     Pipeline(profile, out).run()
     log = capsys.readouterr().out
-    assert log.count("skipped") == 8 and "running" not in log
+    assert log.count("skipped") == 10 and "running" not in log

@@ -38,13 +38,20 @@ class Profile:
     eval_seed: int = 0
     gif_scenes: int = 1
     real_methods: tuple[str, ...] | None = None  # methods also evaluated on --real-data (None: all)
-    # extra GRBO runs from the imitation model at these KL weights, evaluated on val (the beta trade-off)
+    # extra GRBO runs from the imitation model, each evaluated on val: at these KL weights (the beta
+    # trade-off) and with these other training seeds (the spread of the GRBO row; seed 0 is the main run)
     beta_sweep: tuple[float, ...] = ()
+    grbo_seeds: tuple[int, ...] = ()
 
 
 def sweep_name(beta: float) -> str:
     """Run / stage name of the beta-sweep GRBO run with KL weight ``beta`` (e.g. ``grbo_beta0.03``)."""
     return f"grbo_beta{beta:g}"
+
+
+def seed_name(seed: int) -> str:
+    """Run / stage name of the GRBO run with training seed ``seed`` (e.g. ``grbo_seed1``)."""
+    return f"grbo_seed{seed}"
 
 
 def _log(msg: str) -> None:
@@ -147,14 +154,18 @@ class Pipeline:
                     continue
                 res = self.stage(f"eval_{m}_{split}", lambda m=m, s=split, p=path: self.evaluate(m, ckpts[m], s, p))
                 evals[(m, split)] = res["per_scene"]
-        sweep: dict[float, list[dict[str, Any]]] = {}
-        for beta in self.p.beta_sweep:
-            name = sweep_name(beta)
-            ck = self.stage(f"posttrain_{name}", lambda b=beta, n=name: self.posttrain(
-                "grbo", ckpts["imitation"], data, extra=(f"beta={b}",), run=n))["checkpoint"]
-            sweep[beta] = self.stage(f"eval_{name}_val", lambda n=name, c=ck: self.evaluate(
-                n, c, "val", data["val"]))["per_scene"]
-        return self.stage("report", lambda: write_report(self.out, self.p, ckpts, evals, data, sweep))
+        extra = {"beta": {b: self.grbo_variant(sweep_name(b), f"beta={b}", ckpts["imitation"], data)
+                          for b in self.p.beta_sweep},
+                 "seed": {s: self.grbo_variant(seed_name(s), f"seed={s}", ckpts["imitation"], data)
+                          for s in self.p.grbo_seeds}}
+        return self.stage("report", lambda: write_report(self.out, self.p, ckpts, evals, data, extra))
+
+    def grbo_variant(self, name: str, override: str, init: str, data: dict[str, Any]) -> list[dict[str, Any]]:
+        """Post-train GRBO with one ``override`` into ``runs/<name>`` and evaluate it on val (two
+        stages) -> its per-scene rows."""
+        ck = self.stage(f"posttrain_{name}", lambda: self.posttrain("grbo", init, data, extra=(override,),
+                                                                   run=name))["checkpoint"]
+        return self.stage(f"eval_{name}_val", lambda: self.evaluate(name, ck, "val", data["val"]))["per_scene"]
 
 
 def _config_path(rel: str) -> Path:

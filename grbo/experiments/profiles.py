@@ -41,7 +41,9 @@ PROFILES: dict[str, Profile] = {
         methods=("catk", "reinforce", "grbo", "catk+grbo"), rollouts=32, safety_fraction=0.1, gif_scenes=2,
         real_methods=("imitation", "grbo"),
         # the paper's beta trade-off: GRBO at smaller and larger KL weights than the default 0.1
-        beta_sweep=(0.01, 0.03, 0.3)),
+        beta_sweep=(0.01, 0.03, 0.3),
+        # two more training seeds of the GRBO row (same imitation model, subset and evaluation)
+        grbo_seeds=(1, 2)),
 }
 
 

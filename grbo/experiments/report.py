@@ -28,9 +28,11 @@ def split_rows(evals: dict[tuple[str, str], list[dict[str, Any]]], fraction: flo
 
 
 def write_report(out: Path, profile: Any, ckpts: dict[str, str], evals: dict[tuple[str, str], list[dict[str, Any]]],
-                 data: dict[str, Any], sweep: dict[float, list[dict[str, Any]]] | None = None) -> dict[str, Any]:
-    """Tables, ``summary.json``, curves and GIFs of a pipeline run; ``sweep``: per-scene val rows of
-    the beta-sweep GRBO runs by beta (``Profile.beta_sweep``), tabled and plotted with the GRBO row."""
+                 data: dict[str, Any], extra: dict[str, dict[Any, list[dict[str, Any]]]] | None = None
+                 ) -> dict[str, Any]:
+    """Tables, ``summary.json``, curves and GIFs of a pipeline run. ``extra``: per-scene val rows of
+    the extra GRBO runs, ``{"beta": {beta: rows}, "seed": {seed: rows}}`` (``Profile.beta_sweep``,
+    ``grbo_seeds``), tabled with the main GRBO row (and the beta sweep plotted)."""
     from grbo.experiments.pipeline import METHOD_ORDER, profile_dict
 
     evals, chosen = split_rows(evals, profile.safety_fraction)
@@ -49,11 +51,18 @@ def write_report(out: Path, profile: Any, ckpts: dict[str, str], evals: dict[tup
                          "scenes": int(agg["scenes"]), "rollouts": profile.rollouts, "seed": profile.eval_seed})
     summary = {"rows": rows, "config": profile_dict(profile), "checkpoints": ckpts, "data": data}
     figures = []
-    if sweep and ("grbo", "val") in evals:
-        points = beta_points(evals, sweep, profile)
+    extra = extra or {}
+    if ("grbo", "val") in evals and extra.get("beta"):
+        points = variant_points(evals, extra["beta"], _main_value(profile, "beta"), "beta")
         summary["beta_sweep"] = points
-        tables.append(beta_table(points, aggregate(evals[("imitation", "val")])))
+        tables.append(variant_table(points, aggregate(evals[("imitation", "val")]), "beta",
+                                    "Beta sweep (GRBO from the imitation model, validation)"))
         figures.append(_beta_figure(out, points))
+    if ("grbo", "val") in evals and extra.get("seed"):
+        points = variant_points(evals, extra["seed"], _main_value(profile, "seed"), "seed")
+        summary["grbo_seeds"] = points
+        tables.append(variant_table(points, aggregate(evals[("imitation", "val")]), "seed",
+                                    "GRBO over training seeds (validation)", spread=True))
     atomic_write_json(out / "summary.json", summary)
     header = (f"# grbo {profile.name} reproduction\n\nWOSAC 2025 metrics, {profile.rollouts} rollouts per scene, "
               f"top-k {profile.eval_k}, evaluation seed {profile.eval_seed}. Relative change against the "
@@ -65,36 +74,54 @@ def write_report(out: Path, profile: Any, ckpts: dict[str, str], evals: dict[tup
             "figures": [str(f) for f in figures], "gifs": [str(g) for g in gifs]}
 
 
-def beta_points(evals: dict[tuple[str, str], list[dict[str, Any]]], sweep: dict[float, list[dict[str, Any]]],
-                profile: Any) -> list[dict[str, Any]]:
-    """One point per KL weight (the main GRBO run at its configured beta plus the sweep runs), sorted
-    by beta: beta, val collision rate, realism meta-metric and its parts, scenes."""
+def _main_value(profile: Any, key: str) -> float:
+    """``beta`` or ``seed`` of the main GRBO run: its config with the profile's overrides."""
     from grbo.experiments.pipeline import _config_path
     from grbo.train.config import load_config
     from grbo.train.posttrain_config import PosttrainConfig
 
-    base = load_config(PosttrainConfig, _config_path("configs/experiment/pipeline_grbo.yaml"),
-                       list(profile.posttrain_overrides.get("grbo", ()))).beta
-    runs = {float(base): evals[("grbo", "val")], **{float(b): rows for b, rows in sweep.items()}}
+    cfg = load_config(PosttrainConfig, _config_path("configs/experiment/pipeline_grbo.yaml"),
+                      list(profile.posttrain_overrides.get("grbo", ())))
+    return float(getattr(cfg, key))
+
+
+def variant_points(evals: dict[tuple[str, str], list[dict[str, Any]]], runs: dict[Any, list[dict[str, Any]]],
+                   main: float, key: str) -> list[dict[str, Any]]:
+    """One point per value of ``key`` (the main GRBO run at ``main`` plus the extra runs), sorted:
+    the value, val collision rate, realism meta-metric and its parts, scenes, ``default``."""
+    rows = {main: evals[("grbo", "val")], **{float(v): r for v, r in runs.items()}}
     keys = ("collision_rate", "realism_meta_metric", "kinematic", "interactive", "map_based")
     points = []
-    for beta in sorted(runs):
-        agg = aggregate(runs[beta])
-        points.append({"beta": beta, **{k: float(agg[k]) for k in keys}, "scenes": int(agg["scenes"]),
-                       "default": beta == float(base)})
+    for v in sorted(rows):
+        agg = aggregate(rows[v])
+        points.append({key: v if key == "beta" else int(v), **{k: float(agg[k]) for k in keys},
+                       "scenes": int(agg["scenes"]), "default": v == main})
     return points
 
 
-def beta_table(points: list[dict[str, Any]], baseline: dict[str, float]) -> str:
-    """Markdown table of the beta sweep with relative changes against the imitation model."""
-    lines = ["### Beta sweep (GRBO from the imitation model, validation)", "",
-             "| beta | Collision rate | Realism meta-metric | Interactive | Map-based | Kinematic |",
+def variant_table(points: list[dict[str, Any]], baseline: dict[str, float], key: str, title: str,
+                  spread: bool = False) -> str:
+    """Markdown table of extra GRBO runs, relative changes against the imitation model; ``spread``
+    adds a mean +- std row (sample std over the runs)."""
+    cols = ("collision_rate", "realism_meta_metric", "interactive", "map_based", "kinematic")
+
+    def rel(v: float, k: str) -> str:
+        return f"{100.0 * (v - baseline[k]) / baseline[k]:+.1f}%" if baseline.get(k) else "n/a"
+
+    lines = [f"### {title}", "",
+             f"| {key} | Collision rate | Realism meta-metric | Interactive | Map-based | Kinematic |",
              "|---|---|---|---|---|---|"]
     for p in points:
-        cells = [f"{p['beta']:g}" + (" (default)" if p["default"] else "")]
-        for k in ("collision_rate", "realism_meta_metric", "interactive", "map_based", "kinematic"):
-            rel = 100.0 * (p[k] - baseline[k]) / baseline[k] if baseline.get(k) else float("nan")
-            cells.append(f"{p[k]:.4f} ({rel:+.1f}%)")
+        cells = [f"{p[key]:g}" + (" (default)" if p["default"] else "")]
+        cells += [f"{p[k]:.4f} ({rel(p[k], k)})" for k in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    if spread and len(points) > 1:
+        cells = [f"mean +- std ({len(points)} runs)"]
+        for k in cols:
+            vals = [p[k] for p in points]
+            mean = sum(vals) / len(vals)
+            std = (sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)) ** 0.5
+            cells.append(f"{mean:.4f} +- {std:.4f} ({rel(mean, k)})")
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"{points[0]['scenes']} scenes; relative change against the imitation model"]
     return "\n".join(lines) + "\n"
