@@ -3,6 +3,7 @@
 KV cache over recomputing every step's prefix, peak memory, and where the time goes.
 
     .venv/bin/python benchmarks/bench_rollout.py --out benchmarks/results [--threads 2] [--quick]
+    .venv/bin/python benchmarks/bench_rollout.py --real-only --threads 2   # -> bench_rollout_real.*
 
 Scenes: a real WOMD scene's map and agents (``../shared/data/womd``) with its simulated agents
 copied (shifted 3-8 m) or cut to reach 16 / 64 / 128 agents; a synthetic map if the data is
@@ -139,9 +140,10 @@ def run_one(num_agents: int, rollouts: int, mode: str, threads: int, precision: 
     return out
 
 
-def run_real(threads: int, precision: str, limit: int = 0) -> dict:
+def run_real(threads: int, precision: str, limit: int = 0, table: int = 0) -> dict:
     """32 rollouts x 16 steps of every real scene (``../shared/data/womd``), as CAT-K's reference
-    measurement: per-scene wall and CPU seconds, median over the scenes."""
+    measurement: per-scene wall and CPU seconds, median over the scenes (``table``: the engine's
+    edge lookup tables, 0 = exact)."""
     import statistics
 
     torch.set_num_threads(threads)
@@ -157,7 +159,7 @@ def run_real(threads: int, precision: str, limit: int = 0) -> dict:
         return {}
     torch.manual_seed(0)
     policy = SmartPolicy(ModelConfig.preset("nano"), MotionVocab.default()).eval()
-    engine = RolloutEngine(precision=precision)
+    engine = RolloutEngine(precision=precision, edge_table_size=table)
     rows = []
     with torch.no_grad():
         for i, f in enumerate(files):
@@ -168,7 +170,7 @@ def run_real(threads: int, precision: str, limit: int = 0) -> dict:
             engine.rollout(policy, scn, "top_k", 32, gen=torch.Generator().manual_seed(0), k=48)
             rows.append({"scene": f.name, "sim_agents": int(scn.agents.sim_mask.sum()),
                          "wall_s": round(time.perf_counter() - wall, 3), "cpu_s": round(time.process_time() - cpu, 3)})
-    return {"threads": threads, "precision": precision, "scenes": len(rows),
+    return {"threads": threads, "precision": precision, "edge_table": table, "scenes": len(rows),
             "median_wall_s": statistics.median(r["wall_s"] for r in rows),
             "median_cpu_s": statistics.median(r["cpu_s"] for r in rows), "per_scene": rows,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
@@ -206,9 +208,11 @@ def main() -> None:
     ap.add_argument("--mode", default="cached", help=argparse.SUPPRESS)
     ap.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)
     ap.add_argument("--real", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--table", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--real-only", action="store_true", help="only the real-scene runs (CAT-K's setting)")
     args = ap.parse_args()
     if args.real:
-        print(json.dumps(run_real(args.threads, args.precision)))
+        print(json.dumps(run_real(args.threads, args.precision, table=args.table)))
         return
     if args.one:
         print(json.dumps(run_one(args.agents, args.rollouts, args.mode, args.threads, args.precision)))
@@ -221,6 +225,10 @@ def main() -> None:
         "rollout": [], "speedup_vs_catk": {},
     }
     out = Path(args.out)
+    stem = "bench_rollout_real" if args.real_only else "bench_rollout"
+    result["real_scenes"] = []
+    if args.real_only:
+        return _real_scenes(result, out, t, stem)
     for a in (16, 64, 128):  # results are written after every run (a killed run keeps its figures)
         for prec in ("fp32", "bf16"):  # side by side, same scene and seed
             r = _subprocess(["--agents", str(a), "--rollouts", str(g), "--mode", "cached", "--threads", t,
@@ -228,15 +236,8 @@ def main() -> None:
             r["load_average_after"] = os.getloadavg()[0]
             result["rollout"].append(r)
             result["speedup_vs_catk"][f"{a} {prec}"] = round(r["agent_token_steps_per_s"] / CATK_RATE, 2)
-            _write(out, result)
-    result["real_scenes"] = []
-    for prec in ("fp32", "bf16"):  # CAT-K's own setting: every real scene, 32 rollouts x 16 steps
-        r = _subprocess(["--real", "--threads", t, "--precision", prec])
-        if r:
-            r["load_average_after"] = os.getloadavg()[0]
-            r["speedup_vs_catk_median"] = round(CATK_SCENE_S / r["median_wall_s"], 2)
-            result["real_scenes"].append(r)
-            _write(out, result)
+            _write(out, result, stem)
+    _real_scenes(result, out, t, stem)
     kv_cached = _subprocess(["--agents", "64", "--rollouts", "2", "--mode", "cached", "--threads", t])
     kv_uncached = _subprocess(["--agents", "64", "--rollouts", "2", "--mode", "uncached", "--threads", t])
     result["kv_cache"] = {"cached_wall_s": kv_cached["wall_s"], "uncached_wall_s": kv_uncached["wall_s"],
@@ -244,16 +245,28 @@ def main() -> None:
                           "speedup_wall": round(kv_uncached["wall_s"] / kv_cached["wall_s"], 2),
                           "speedup_cpu": round(kv_uncached["cpu_s"] / kv_cached["cpu_s"], 2),
                           "setting": "64 agents, 2 rollouts, 16 steps; uncached = teacher-forced prefix each step"}
-    _write(out, result)
+    _write(out, result, stem)
     profile = _subprocess(["--agents", "64", "--rollouts", "4", "--mode", "profile", "--threads", t])
     result["time_share_64_agents"] = profile["time_share"]
-    _write(out, result)
+    _write(out, result, stem)
 
 
-def _write(out: Path, result: dict) -> None:
+def _real_scenes(result: dict, out: Path, threads: str, stem: str) -> None:
+    """CAT-K's own setting: every real scene, 32 rollouts x 16 steps, exact fp32 and bf16, and bf16
+    with 1024-point edge lookup tables (the fastest inference setting), side by side."""
+    for prec, table in (("fp32", 0), ("bf16", 0), ("bf16", 1024)):
+        r = _subprocess(["--real", "--threads", threads, "--precision", prec, "--table", str(table)])
+        if r:
+            r["load_average_after"] = os.getloadavg()[0]
+            r["speedup_vs_catk_median"] = round(CATK_SCENE_S / r["median_wall_s"], 2)
+            result["real_scenes"].append(r)
+            _write(out, result, stem)
+
+
+def _write(out: Path, result: dict, stem: str = "bench_rollout") -> None:
     from grbo.fsutil import atomic_write_json, atomic_write_text
 
-    atomic_write_json(out / "bench_rollout.json", result)
+    atomic_write_json(out / f"{stem}.json", result)
     lines = ["# bench_rollout", "", f"nano, {result['torch_threads']} torch threads, CPU", "",
              "| agents | precision | rollouts | wall s | cpu s | agent-token-steps/s (wall) | per cpu-s | x CAT-K | "
              "peak RSS MB | load avg |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -264,8 +277,10 @@ def _write(out: Path, result: dict) -> None:
                      f"{r['agent_token_steps_per_s']} | {r['agent_token_steps_per_cpu_s']} | {speedup} | "
                      f"{r['peak_rss_mb']} | {r['load_average_after']:.1f} |")
     for r in result.get("real_scenes", []):
+        tables = f", edge tables {r['edge_table']}" if r.get("edge_table") else ""
         lines += ["", f"Real scenes ({r['scenes']} WOMD scenes, 32 rollouts x 16 steps, {r['threads']} threads, "
-                  f"{r['precision']}): median {r['median_wall_s']:.2f} s wall, {r['median_cpu_s']:.2f} s CPU per scene "
+                  f"{r['precision']}{tables}): median {r['median_wall_s']:.2f} s wall, "
+                  f"{r['median_cpu_s']:.2f} s CPU per scene "
                   f"(CAT-K: {CATK_SCENE_S:.0f} s wall -> x{r['speedup_vs_catk_median']}); "
                   f"load average {r['load_average_after']:.1f}"]
     if "kv_cache" in result:
@@ -274,7 +289,7 @@ def _write(out: Path, result: dict) -> None:
                   f"(wall {kv['speedup_wall']}x, cpu {kv['speedup_cpu']}x; {kv['setting']})"]
     if "time_share_64_agents" in result:
         lines += ["", f"CPU time shares (64 agents): {result['time_share_64_agents']}"]
-    atomic_write_text(out / "bench_rollout.md", "\n".join(lines) + "\n")
+    atomic_write_text(out / f"{stem}.md", "\n".join(lines) + "\n")
     print("\n".join(lines), flush=True)
 
 

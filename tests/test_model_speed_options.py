@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from model_fixtures import small_config, synthetic_inputs, tiny_vocab
 
@@ -68,6 +69,28 @@ def test_edge_table_option_changes_logits_only_slightly_and_keeps_cache_equal_to
         step, _ = approx.begin(inp)
     assert 0 < (a - b).abs().max() < 1e-3
     assert (step - b[:, :, 1]).abs().max() < 1e-5
+
+
+def test_engine_edge_tables_are_a_parameter_sharing_view_with_near_exact_rollouts():
+    from grbo.sim.rollout import RolloutEngine
+
+    vocab = tiny_vocab()
+    torch.manual_seed(0)
+    policy = SmartPolicy(small_config(), vocab).eval()
+    view = policy.with_edge_tables(1024)
+    assert view.cfg.edge_table_size == 1024 and policy.cfg.edge_table_size == 0
+    assert view.head[-1].weight is policy.head[-1].weight  # shared: an update shows through
+    inp = synthetic_inputs(vocab, num_scenes=1, num_agents=6)
+    with torch.no_grad():
+        diff = (view(inp) - policy(inp)).abs().max()
+        runs = [RolloutEngine(edge_table_size=n).rollout(policy, None, "argmax", 2, inputs=inp,
+                                                         gen=torch.Generator().manual_seed(0))
+                for n in (0, 1024)]
+    assert 0 < diff < 1e-3
+    assert torch.equal(runs[0].tokens, runs[1].tokens)  # greedy decoding takes the same tokens
+    assert (runs[0].logp - runs[1].logp).abs().max() < 1e-3
+    with pytest.raises(ValueError, match="edge_table_size=1"):
+        RolloutEngine(edge_table_size=1)
 
 
 def test_attention_matches_per_edge_keys_and_values():

@@ -35,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                    help="rollout compute precision (bf16: faster on AMX CPUs and GPUs)")
+    p.add_argument("--edge-table", type=int, default=0, metavar="N",
+                   help="read the edge embeddings from lookup tables of N points (e.g. 1024: faster, token "
+                        "probabilities within ~3e-5 of exact); 0 = exact (default)")
     p.add_argument("--workers", type=int, default=1, help="processes over scenes (CPU; one thread each)")
     p.add_argument("--name", default=None, help="row name in the table (default: checkpoint stem)")
     p.set_defaults(func=run)
@@ -85,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     rows = evaluate_checkpoint(args.checkpoint, mine, workers=args.workers, device=args.device,
                                progress=rank == 0, rollouts=args.rollouts, sampler=args.sampler,
                                sampler_kw=_sampler_kw(args), seed=args.seed, config=args.config,
-                               precision=args.precision)
+                               precision=args.precision, edge_table_size=args.edge_table)
     out = Path(args.out)
     if world > 1:
         write_rank_rows(out, rank, rows)
@@ -95,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
     name = args.name or Path(args.checkpoint).stem
     meta = {"name": name, "checkpoint": str(args.checkpoint), "data": list(args.data), "rollouts": args.rollouts,
             "config": args.config, "sampler": args.sampler, "k": args.k, "temperature": args.temperature,
-            "seed": args.seed, "precision": args.precision, "subset": args.subset,
+            "seed": args.seed, "precision": args.precision, "edge_table": args.edge_table, "subset": args.subset,
             "seconds": round(time.time() - t0, 2)}
     res = write_results(out, rows, meta, baseline=baseline, name=name)
     if args.select_safety_critical is not None:

@@ -51,6 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                    help="network compute precision (bf16: faster on AMX CPUs and GPUs)")
+    p.add_argument("--edge-table", type=int, default=0, metavar="N",
+                   help="read the edge embeddings from lookup tables of N points (e.g. 1024: faster, token "
+                        "probabilities within ~3e-5 of exact); 0 = exact (default)")
     p.add_argument("--limit", type=int, default=0, help="stop after N scenes (0: all)")
     p.set_defaults(func=run)
 
@@ -66,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     options = {name: getattr(args, name) for name in _SAMPLER_OPTIONS[args.sampler]}
     label = " ".join([args.sampler] + [f"{k}={v}" for k, v in options.items()])
     out = Path(args.out)
-    engine = RolloutEngine(precision=args.precision)
+    engine = RolloutEngine(precision=args.precision, edge_table_size=args.edge_table)
     scenes = read_scenarios(args.data)
     written: list[Path] = []
     start = time.perf_counter()

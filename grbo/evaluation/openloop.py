@@ -65,12 +65,13 @@ def scene_row(scenario_id: str, metrics: dict[str, Any], num_agents: int) -> dic
 def rollout_scenes(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = WOSAC_ROLLOUTS,
                    sampler: str = "top_k", sampler_kw: dict[str, Any] | None = None, seed: int = 0,
                    device: str | torch.device = "cpu",
-                   precision: str = "fp32") -> Iterator[tuple[Scenario, dict[str, np.ndarray]]]:
+                   precision: str = "fp32", edge_table_size: int = 0
+                   ) -> Iterator[tuple[Scenario, dict[str, np.ndarray]]]:
     """Yield (scene, WOSAC arrays) for every scene: ``rollouts`` joint rollouts in eval mode
-    (``precision``: the engine's "fp32" or "bf16")."""
+    (``precision``: the engine's "fp32" or "bf16"; ``edge_table_size``: its edge lookup tables)."""
     from grbo.sim.rollout import RolloutEngine
 
-    engine = RolloutEngine(precision=precision)
+    engine = RolloutEngine(precision=precision, edge_table_size=edge_table_size)
     kw = {"k": 48, "temperature": 1.0} if sampler_kw is None else dict(sampler_kw)
     policy.eval()
     for scn in scenes:
@@ -84,7 +85,8 @@ def rollout_scenes(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = W
 def evaluate_policy(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = WOSAC_ROLLOUTS,
                     sampler: str = "top_k", sampler_kw: dict[str, Any] | None = None, seed: int = 0,
                     config: str = "2025", device: str | torch.device = "cpu", progress: bool = True,
-                    total: int | None = None, precision: str = "fp32") -> list[dict[str, Any]]:
+                    total: int | None = None, precision: str = "fp32", edge_table_size: int = 0
+                    ) -> list[dict[str, Any]]:
     """Per-scene WOSAC metrics of a policy (one row per scene, see ``scene_row``)."""
     from tqdm import tqdm
 
@@ -93,7 +95,8 @@ def evaluate_policy(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = 
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=total, desc="eval", unit="scene", disable=not progress, dynamic_ncols=True)
     for scn, arrays in rollout_scenes(policy, scenes, rollouts=rollouts, sampler=sampler,
-                                      sampler_kw=sampler_kw, seed=seed, device=device, precision=precision):
+                                      sampler_kw=sampler_kw, seed=seed, device=device, precision=precision,
+                                      edge_table_size=edge_table_size):
         m = wosac_metrics(scn, arrays, config=config, device=device)
         rows.append(scene_row(scn.scenario_id[0], m, int(arrays["object_ids"].shape[0])))
         bar.update(1)

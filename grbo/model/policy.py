@@ -102,6 +102,17 @@ class SmartPolicy(nn.Module):
                 mod_out.freqs.weight.data = mod.freqs.weight.data.clone()
         return out
 
+    def with_edge_tables(self, size: int) -> SmartPolicy:
+        """This policy reading its radius-bounded edge embeddings from lookup tables of ``size`` points
+        (``ModelConfig.edge_table_size``; 0 = exact evaluation): a view that shares every parameter
+        (updates show through), for fast inference. On a trained nano, 1024 points change the
+        teacher-forced token probabilities by at most ~3e-5 (docs/model.md)."""
+        if size == self.cfg.edge_table_size:
+            return self
+        out = copy.copy(self)  # shallow: same submodules and parameters
+        out.cfg = dataclasses.replace(self.cfg, edge_table_size=size)
+        return out
+
     def prepare(self, scn: Any) -> PolicyInputs:
         """``build_inputs`` of a Scenario with this policy's vocabulary, on the policy's device."""
         from grbo.model.inputs import build_inputs

@@ -71,16 +71,23 @@ class RolloutEngine:
     precision: "fp32" (default) or "bf16": the network computes in bfloat16 on a cast copy of the
     policy (``SmartPolicy.cast``; geometry and the returned log-probs stay float32), 1.5-2x faster
     on CPUs with AMX and on GPUs; the logits differ from fp32 by ~1e-2 (a different sample path).
+    edge_table_size: > 0 reads the policy's map-map, map-agent and agent-agent edge embeddings from
+    lookup tables of that many points (``SmartPolicy.with_edge_tables``; an approximation, 1024
+    points: token probabilities within ~3e-5 of exact on a trained nano); 0 (default) = exact.
     """
 
     def __init__(self, *, with_grad: bool = False, keep_logits: bool = False,
-                 num_steps: int = NUM_FUTURE_TOKENS, precision: str = "fp32", record_context: bool = False) -> None:
+                 num_steps: int = NUM_FUTURE_TOKENS, precision: str = "fp32", record_context: bool = False,
+                 edge_table_size: int = 0) -> None:
         if not 1 <= num_steps <= NUM_FUTURE_TOKENS:
             raise ValueError(f"num_steps={num_steps}: must be in 1..{NUM_FUTURE_TOKENS}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r}: choose one of {sorted(PRECISIONS)}")
         if with_grad and precision != "fp32":
             raise ValueError("with_grad rollouts run in fp32 (the policy's own parameters)")
+        if edge_table_size < 0 or edge_table_size == 1:
+            raise ValueError(f"edge_table_size={edge_table_size}: 0 (exact) or >= 2 points")
+        self.edge_table_size = edge_table_size
         self.with_grad, self.keep_logits, self.num_steps = with_grad, keep_logits, num_steps
         self.precision = precision
         # keep the teacher-forcing context of the decoded slots (fp32 only: re-scoring is fp32)
@@ -131,6 +138,8 @@ class RolloutEngine:
         """The policy (and a cached map encoding) in the engine's precision; the cast copy is kept
         while the source policy's parameters are unchanged (same tensors, same versions)."""
         dtype = PRECISIONS[self.precision]
+        if self.edge_table_size and hasattr(policy, "with_edge_tables"):
+            policy = policy.with_edge_tables(self.edge_table_size)
         if dtype == torch.float32 or not hasattr(policy, "cast"):
             return policy, map_enc
         params = list(policy.parameters())
