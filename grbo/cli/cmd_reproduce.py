@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
+from typing import Any
+
+from grbo.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,6 +24,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--real-data", default=None, help="real WOMD scenes to evaluate too (e.g. ../shared/data/womd)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--workers", type=int, default=2, help="evaluation processes over scenes (CPU)")
+    p.add_argument("--beta-sweep", default=None, metavar="B1,B2,..",
+                   help="open-loop profiles: extra GRBO runs at these KL weights (default: the profile's; "
+                        "'' for none)")
+    p.add_argument("--grbo-seeds", default=None, metavar="S1,S2,..",
+                   help="open-loop profiles: extra GRBO runs with these training seeds (default: the "
+                        "profile's; '' for none)")
     p.add_argument("--others", choices=("policy", "log"), default="policy",
                    help="closed-loop profile: the other agents are reactive sim agents driven by the policy "
                         "(default) or replay the log")
@@ -38,8 +48,20 @@ def run(args: argparse.Namespace) -> int:
     from grbo.experiments.profiles import get_profile
 
     prof = get_profile(args.profile)
+    if args.beta_sweep is not None:
+        prof = dataclasses.replace(prof, beta_sweep=_numbers(args.beta_sweep, float, "--beta-sweep"))
+    if args.grbo_seeds is not None:
+        prof = dataclasses.replace(prof, grbo_seeds=_numbers(args.grbo_seeds, int, "--grbo-seeds"))
     out = Path(args.out or f"results/{prof.name}")
     res = Pipeline(prof, out, real_data=args.real_data, device=args.device, workers=args.workers).run()
     print(Path(res["tables"]).read_text())
     print(f"wrote {res['summary']}, {len(res['figures'])} figures, {len(res['gifs'])} GIFs under {out}")
     return 0
+
+
+def _numbers(text: str, kind: Any, flag: str) -> tuple:
+    """``"0.01,0.3"`` -> (0.01, 0.3); ``""`` -> ()."""
+    try:
+        return tuple(kind(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"{flag} {text!r}: expected a comma-separated list of numbers") from None
