@@ -31,7 +31,7 @@ demo: venv
 REAL_DATA ?= $(wildcard ../shared/data/womd)
 
 reproduce: venv
-	$(VENV)/bin/grbo reproduce --profile small --out results/reproduce --workers 2 $(if $(REAL_DATA),--real-data $(REAL_DATA))
+	$(VENV)/bin/grbo reproduce --profile small --out results/reproduce --workers 2 --jobs 2 $(if $(REAL_DATA),--real-data $(REAL_DATA))
 
 reproduce-closed-loop: venv
 	$(VENV)/bin/grbo reproduce --profile closed-loop --out results/closed_loop $(if $(REAL_DATA),--real-data $(REAL_DATA))

@@ -2,8 +2,10 @@
 
 import dataclasses
 import json
+import shutil
 
 import pytest
+import torch
 
 from grbo.experiments.pipeline import Pipeline
 from grbo.experiments.profiles import get_profile
@@ -11,7 +13,15 @@ from grbo.experiments.profiles import get_profile
 pytestmark = pytest.mark.slow
 
 
-def test_smoke_pipeline_writes_every_artifact_and_resumes(tmp_path, capsys):
+@pytest.fixture
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # the parallel run's processes get 1 thread each: equal arithmetic
+    yield
+    torch.set_num_threads(n)
+
+
+def test_smoke_pipeline_writes_every_artifact_and_resumes(tmp_path, capsys, one_thread):
     out = tmp_path / "run"
     profile = dataclasses.replace(get_profile("smoke"), beta_sweep=(0.5,), grbo_seeds=(1,))
     res = Pipeline(profile, out).run()
@@ -45,3 +55,16 @@ def test_smoke_pipeline_writes_every_artifact_and_resumes(tmp_path, capsys):
     Pipeline(profile, out).run()
     log = capsys.readouterr().out
     assert log.count("skipped") == 10 and "running" not in log
+    # the same stages in 2 processes after the same pre-training give the same numbers
+    par = tmp_path / "parallel"
+    (par / "stages").mkdir(parents=True)
+    for name in ("data", "pretrain"):
+        shutil.copy(out / "stages" / f"{name}.json", par / "stages")
+    assert Pipeline(profile, par).chains() == ["imitation", "grbo", "grbo_beta0.5", "grbo_seed1"]
+    Pipeline(profile, par).run(jobs=2)
+    log = capsys.readouterr().out
+    assert "4 chains in 2 processes (1 threads, 1 eval workers each)" in log
+    assert log.count("stage posttrain_grbo: done earlier, skipped") == 1  # the ordered pass only reads
+    par_summary = json.loads((par / "summary.json").read_text())
+    for key in ("rows", "beta_sweep", "grbo_seeds"):
+        assert par_summary[key] == summary[key]

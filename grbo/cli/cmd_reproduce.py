@@ -24,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--real-data", default=None, help="real WOMD scenes to evaluate too (e.g. ../shared/data/womd)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--workers", type=int, default=2, help="evaluation processes over scenes (CPU)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="open-loop profiles: run the post-training chains (one per method and extra GRBO run) "
+                        "in this many processes at once, threads and --workers split between them")
     p.add_argument("--beta-sweep", default=None, metavar="B1,B2,..",
                    help="open-loop profiles: extra GRBO runs at these KL weights (default: the profile's; "
                         "'' for none)")
@@ -52,8 +55,10 @@ def run(args: argparse.Namespace) -> int:
         prof = dataclasses.replace(prof, beta_sweep=_numbers(args.beta_sweep, float, "--beta-sweep"))
     if args.grbo_seeds is not None:
         prof = dataclasses.replace(prof, grbo_seeds=_numbers(args.grbo_seeds, int, "--grbo-seeds"))
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs {args.jobs}: need at least 1")
     out = Path(args.out or f"results/{prof.name}")
-    res = Pipeline(prof, out, real_data=args.real_data, device=args.device, workers=args.workers).run()
+    res = Pipeline(prof, out, real_data=args.real_data, device=args.device, workers=args.workers).run(jobs=args.jobs)
     print(Path(res["tables"]).read_text())
     print(f"wrote {res['summary']}, {len(res['figures'])} figures, {len(res['gifs'])} GIFs under {out}")
     return 0

@@ -136,29 +136,73 @@ class Pipeline:
         return {"dir": str(out), "per_scene": rows}
 
     # ---- the whole run ------------------------------------------------------------------------
-    def run(self) -> dict[str, Any]:
+    def run(self, jobs: int = 1) -> dict[str, Any]:
+        """All stages in order -> the report's paths. ``jobs`` > 1 first runs the independent chains
+        after pre-training (one per method, the imitation evaluations, each extra GRBO run) in that
+        many processes, threads split between them; the ordered pass then only assembles the report."""
         from grbo.experiments.report import write_report
 
         data = self.stage("data", self.make_data)
-        ckpts = {"imitation": self.stage("pretrain", lambda: self.pretrain(data))["checkpoint"]}
-        for m in self.p.methods:
-            init = ckpts["catk"] if m == "catk+grbo" else ckpts["imitation"]
-            ckpts[m] = self.stage(f"posttrain_{m}", lambda m=m, init=init: self.posttrain(m, init, data))["checkpoint"]
-        splits = {"val": data["val"]}
-        if self.real_data:
-            splits["real"] = self.real_data
+        imitation = self.stage("pretrain", lambda: self.pretrain(data))["checkpoint"]
+        if jobs > 1:
+            self._run_parallel(jobs)
+        ckpts: dict[str, str] = {"imitation": imitation}
         evals: dict[tuple[str, str], list[dict[str, Any]]] = {}
-        for m in ckpts:
-            for split, path in splits.items():
-                if split == "real" and self.p.real_methods is not None and m not in self.p.real_methods:
-                    continue
-                res = self.stage(f"eval_{m}_{split}", lambda m=m, s=split, p=path: self.evaluate(m, ckpts[m], s, p))
-                evals[(m, split)] = res["per_scene"]
-        extra = {"beta": {b: self.grbo_variant(sweep_name(b), f"beta={b}", ckpts["imitation"], data)
+        for m in ("imitation", *self.p.methods):
+            self._method(m, data, ckpts, evals)
+        extra = {"beta": {b: self.grbo_variant(sweep_name(b), f"beta={b}", imitation, data)
                           for b in self.p.beta_sweep},
-                 "seed": {s: self.grbo_variant(seed_name(s), f"seed={s}", ckpts["imitation"], data)
+                 "seed": {s: self.grbo_variant(seed_name(s), f"seed={s}", imitation, data)
                           for s in self.p.grbo_seeds}}
         return self.stage("report", lambda: write_report(self.out, self.p, ckpts, evals, data, extra))
+
+    def _method(self, m: str, data: dict[str, Any], ckpts: dict[str, str],
+                evals: dict[tuple[str, str], list[dict[str, Any]]]) -> None:
+        """Post-train method ``m`` (not the imitation model: ``ckpts`` holds it) and evaluate it on
+        val and, where the profile asks, real scenes; fills ``ckpts`` and ``evals``."""
+        if m != "imitation":
+            init = ckpts["catk"] if m == "catk+grbo" else ckpts["imitation"]
+            ckpts[m] = self.stage(f"posttrain_{m}", lambda: self.posttrain(m, init, data))["checkpoint"]
+        splits = {"val": data["val"], **({"real": self.real_data} if self.real_data else {})}
+        for split, path in splits.items():
+            if split == "real" and self.p.real_methods is not None and m not in self.p.real_methods:
+                continue
+            res = self.stage(f"eval_{m}_{split}", lambda s=split, p=path: self.evaluate(m, ckpts[m], s, p))
+            evals[(m, split)] = res["per_scene"]
+
+    def chains(self) -> list[str]:
+        """Names of the chains after pre-training that depend on nothing but it (``run_chain``)."""
+        methods = [m for m in self.p.methods if m != "catk+grbo"]
+        extra = [sweep_name(b) for b in self.p.beta_sweep] + [seed_name(s) for s in self.p.grbo_seeds]
+        return ["imitation", *methods, *extra]
+
+    def run_chain(self, name: str) -> None:
+        """Run one chain of ``chains()``: a method with its evaluations (CAT-K followed by
+        CAT-K+GRBO, which starts from it), or one extra GRBO run; its stages are marked as usual."""
+        data = json.loads((self.out / "stages" / "data.json").read_text())
+        ckpts = {"imitation": json.loads((self.out / "stages" / "pretrain.json").read_text())["checkpoint"]}
+        variants = {**{sweep_name(b): f"beta={b}" for b in self.p.beta_sweep},
+                    **{seed_name(s): f"seed={s}" for s in self.p.grbo_seeds}}
+        if name in variants:
+            self.grbo_variant(name, variants[name], ckpts["imitation"], data)
+            return
+        for m in [name, *(["catk+grbo"] if name == "catk" and "catk+grbo" in self.p.methods else [])]:
+            self._method(m, data, ckpts, {})
+
+    def _run_parallel(self, jobs: int) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        import torch
+
+        threads = max(1, torch.get_num_threads() // jobs)
+        workers = max(1, self.workers // jobs)
+        _log(f"{len(self.chains())} chains in {jobs} processes ({threads} threads, {workers} eval workers each)")
+        args = (self.p, str(self.out), self.real_data, self.device, workers, threads)
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_chain_worker, *args, name) for name in self.chains()]
+            for f in futures:
+                f.result()  # the first failure is raised once the others are done
 
     def grbo_variant(self, name: str, override: str, init: str, data: dict[str, Any]) -> list[dict[str, Any]]:
         """Post-train GRBO with one ``override`` into ``runs/<name>`` and evaluate it on val (two
@@ -166,6 +210,15 @@ class Pipeline:
         ck = self.stage(f"posttrain_{name}", lambda: self.posttrain("grbo", init, data, extra=(override,),
                                                                    run=name))["checkpoint"]
         return self.stage(f"eval_{name}_val", lambda: self.evaluate(name, ck, "val", data["val"]))["per_scene"]
+
+
+def _chain_worker(profile: Profile, out: str, real_data: str | None, device: str, workers: int, threads: int,
+                  name: str) -> None:
+    """Process entry of ``Pipeline.run_chain`` (parallel runs)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    Pipeline(profile, out, real_data=real_data, device=device, workers=workers).run_chain(name)
 
 
 def _config_path(rel: str) -> Path:
