@@ -1,5 +1,6 @@
 """Named pipeline profiles: ``demo`` (about 15 minutes on 2 CPU cores) and ``small`` (the paper's
-open-loop tables at small scale, an hour or more on 2 cores)."""
+open-loop tables at small scale, with a beta sweep and three GRBO seeds: about 2 hours on 2 cores
+with ``--jobs 2``)."""
 
 from __future__ import annotations
 

@@ -3,7 +3,7 @@ seed: 0
 device: cpu
 data:
   train:
-  - /work/runs/reproduce_s3/data/train.tfrecord
+  - /work/runs/reproduce_s5/data/train.tfrecord
   synthetic: null
   subset: 0.1
   subset_seed: 0

@@ -22,7 +22,7 @@ model:
   recompute_edges: true
 data:
   train:
-  - /work/runs/reproduce_s3/data/train.tfrecord
+  - /work/runs/reproduce_s5/data/train.tfrecord
   val: []
   synthetic: null
   in_memory: true
@@ -55,5 +55,5 @@ trainer:
   checkpoint_every: 100
   val_every: 0
   seed: 0
-  out_dir: /work/runs/reproduce_s3/runs/imitation
+  out_dir: /work/runs/reproduce_s5/runs/imitation
   progress_bar: true
