@@ -35,6 +35,7 @@ from grbo.constants import (
 from grbo.data.agent_rows import agents_first, put_agent_rows, take_agent_rows
 from grbo.data.scenario import Scenario
 from grbo.geometry import rotate, wrap_angle
+from grbo.hardware import warn_if_slow_bf16
 from grbo.sampling.base import Sampler, StepContext, bind
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}  # compute dtype of the network in rollouts
@@ -145,6 +146,7 @@ class RolloutEngine:
         params = list(policy.parameters())
         key = (id(policy), tuple(p.data_ptr() for p in params[:4]), sum(p._version for p in params))
         if self._cast is None or self._cast[0] != key:
+            warn_if_slow_bf16(params[0].device, "rollouts")
             self._cast = (key, policy.cast(dtype).train(policy.training))
         if map_enc is not None and map_enc.feat.dtype != dtype:
             map_enc = map_enc.to_dtype(dtype)

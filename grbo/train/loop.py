@@ -27,12 +27,14 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from grbo.errors import ConfigError
 from grbo.fsutil import atomic_torch_save, atomic_write_text
+from grbo.hardware import warn_if_slow_bf16
 from grbo.tokens.vocab import MotionVocab
 from grbo.train.config import PretrainConfig, dump_config, save_config, to_dict
 from grbo.train.data import SceneDataModule
@@ -82,6 +84,9 @@ def build_trainer(cfg: PretrainConfig, callbacks: Sequence[Callback] = (), *,
                            save_last=True, save_top_k=1, save_on_train_epoch_end=False)
     val = {"val_check_interval": t.val_every, "check_val_every_n_epoch": None} if has_val and t.val_every \
         else {"limit_val_batches": 0}
+    on_cpu = t.accelerator == "cpu" or (t.accelerator == "auto" and not torch.cuda.is_available())
+    if t.precision == "bf16" and on_cpu:
+        warn_if_slow_bf16("cpu", "pre-training")
     strategy: Any = t.strategy
     if t.strategy == "ddp":
         from lightning.pytorch.strategies import DDPStrategy

@@ -1,0 +1,27 @@
+"""What this machine runs fast: bf16 on a CPU needs native support (AVX512-BF16 or AMX), else
+torch emulates it and a bf16 run is several times slower than fp32 (measured: pre-training nano
+0.05 vs 0.44 scenes/s on an AMD EPYC without it; on a Xeon with AMX bf16 was 1.25x faster)."""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+
+_warned: set[str] = set()
+
+
+def cpu_has_fast_bf16() -> bool:
+    """True when the CPU has native bfloat16 matmuls (AVX512-BF16 or AMX tiles)."""
+    cpu = torch.cpu
+    checks = [getattr(cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(bool(f()) for f in checks if f is not None)
+
+
+def warn_if_slow_bf16(device: torch.device | str, what: str) -> None:
+    """Warn once per ``what`` when bf16 is asked for on a CPU that would emulate it."""
+    if torch.device(device).type != "cpu" or what in _warned or cpu_has_fast_bf16():
+        return
+    _warned.add(what)
+    warnings.warn(f"{what}: bf16 was asked for, but this CPU has no native bfloat16 (AVX512-BF16 / AMX), "
+                  "so it is emulated and much slower than fp32; use fp32 here", RuntimeWarning, stacklevel=3)
