@@ -1,4 +1,5 @@
-"""Write docs/cli.md from the argparse definitions: `python scripts/gen_cli_docs.py`."""
+"""Write docs/cli.md from the argparse definitions: `python scripts/gen_cli_docs.py` (with Python 3.11:
+argparse lays help out differently in other versions; tests/test_cli_docs.py checks the file)."""
 
 from __future__ import annotations
 

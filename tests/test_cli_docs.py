@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import runpy
+import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# argparse's help layout changes between Python versions; the file is generated with 3.11
+@pytest.mark.skipif(sys.version_info[:2] != (3, 11), reason="docs/cli.md is generated with Python 3.11")
 def test_cli_reference_is_up_to_date():
     render = runpy.run_path(str(ROOT / "scripts" / "gen_cli_docs.py"))["render"]
     text = render()
