@@ -26,3 +26,9 @@ def test_bad_list_is_one_clear_error(tmp_path, capsys):
     assert main(["reproduce", "--profile", "smoke", "--out", str(tmp_path / "r"), "--beta-sweep", "0.1,abc"]) == 2
     assert "--beta-sweep '0.1,abc'" in capsys.readouterr().err
     assert not (tmp_path / "r" / "stages").exists()  # nothing ran
+
+
+def test_jobs_below_one_is_refused_before_anything_runs(tmp_path, capsys):
+    assert main(["reproduce", "--profile", "smoke", "--out", str(tmp_path / "r"), "--jobs", "0"]) == 2
+    assert "--jobs 0: need at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "stages").exists()

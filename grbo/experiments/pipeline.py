@@ -150,10 +150,9 @@ class Pipeline:
         evals: dict[tuple[str, str], list[dict[str, Any]]] = {}
         for m in ("imitation", *self.p.methods):
             self._method(m, data, ckpts, evals)
-        extra = {"beta": {b: self.grbo_variant(sweep_name(b), f"beta={b}", imitation, data)
-                          for b in self.p.beta_sweep},
-                 "seed": {s: self.grbo_variant(seed_name(s), f"seed={s}", imitation, data)
-                          for s in self.p.grbo_seeds}}
+        extra: dict[str, dict[Any, list[dict[str, Any]]]] = {"beta": {}, "seed": {}}
+        for kind, value, name, override in self.variant_runs():
+            extra[kind][value] = self.grbo_variant(name, override, imitation, data)
         return self.stage("report", lambda: write_report(self.out, self.p, ckpts, evals, data, extra))
 
     def _method(self, m: str, data: dict[str, Any], ckpts: dict[str, str],
@@ -170,19 +169,22 @@ class Pipeline:
             res = self.stage(f"eval_{m}_{split}", lambda s=split, p=path: self.evaluate(m, ckpts[m], s, p))
             evals[(m, split)] = res["per_scene"]
 
+    def variant_runs(self) -> list[tuple[str, Any, str, str]]:
+        """The profile's extra GRBO runs as (kind "beta" | "seed", value, run name, override)."""
+        return ([("beta", b, sweep_name(b), f"beta={b}") for b in self.p.beta_sweep]
+                + [("seed", s, seed_name(s), f"seed={s}") for s in self.p.grbo_seeds])
+
     def chains(self) -> list[str]:
         """Names of the chains after pre-training that depend on nothing but it (``run_chain``)."""
         methods = [m for m in self.p.methods if m != "catk+grbo"]
-        extra = [sweep_name(b) for b in self.p.beta_sweep] + [seed_name(s) for s in self.p.grbo_seeds]
-        return ["imitation", *methods, *extra]
+        return ["imitation", *methods, *(name for _, _, name, _ in self.variant_runs())]
 
     def run_chain(self, name: str) -> None:
         """Run one chain of ``chains()``: a method with its evaluations (CAT-K followed by
         CAT-K+GRBO, which starts from it), or one extra GRBO run; its stages are marked as usual."""
         data = json.loads((self.out / "stages" / "data.json").read_text())
         ckpts = {"imitation": json.loads((self.out / "stages" / "pretrain.json").read_text())["checkpoint"]}
-        variants = {**{sweep_name(b): f"beta={b}" for b in self.p.beta_sweep},
-                    **{seed_name(s): f"seed={s}" for s in self.p.grbo_seeds}}
+        variants = {run: override for _, _, run, override in self.variant_runs()}
         if name in variants:
             self.grbo_variant(name, variants[name], ckpts["imitation"], data)
             return
