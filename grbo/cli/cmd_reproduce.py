@@ -36,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--others", choices=("policy", "log"), default="policy",
                    help="closed-loop profile: the other agents are reactive sim agents driven by the policy "
                         "(default) or replay the log")
+    p.add_argument("--goal-posttrain", choices=("grbo", "catk"), default=None,
+                   help="closed-loop profile: post-train the goal model with this method on its training scenes "
+                        "before planning (GRBO at beta 0.03, 15%% subset)")
     p.set_defaults(func=run)
 
 
@@ -44,8 +47,9 @@ def run(args: argparse.Namespace) -> int:
         from grbo.experiments.closed_loop import reproduce_closed_loop
 
         out = Path(args.out or "results/closed_loop")
-        reproduce_closed_loop(out, real_data=args.real_data, device=args.device, others=args.others)
-        print((out / "table.md").read_text())
+        res = reproduce_closed_loop(out, real_data=args.real_data, device=args.device, others=args.others,
+                                    goal_posttrain=args.goal_posttrain)
+        print((Path(res.get("out", out)) / "table.md").read_text())
         return 0
     from grbo.experiments.pipeline import Pipeline
     from grbo.experiments.profiles import get_profile

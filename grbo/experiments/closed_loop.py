@@ -1,12 +1,14 @@
 """``grbo reproduce --profile closed-loop``: pre-train a goal-conditioned nano on synthetic scenes,
-then compare Top-K with hybrid Warm-K/Top-K receding-horizon planning (method.md, section 5) on
-unprotected straight and right-turn scenes. Resumable per stage, like the open-loop pipeline."""
+optionally post-train it (GRBO or CAT-K on the same scenes, goals from the log), then compare Top-K
+with hybrid Warm-K/Top-K receding-horizon planning (method.md, section 5) on unprotected straight
+and right-turn scenes. Resumable per stage, like the open-loop pipeline."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
+from grbo.errors import ConfigError
 from grbo.experiments.pipeline import Pipeline, Profile, _config_path
 
 # 400 steps of 4 scenes (~25 passes over the 64 scenes; ~1 h on one shared CPU core at ~8 s a
@@ -14,14 +16,27 @@ from grbo.experiments.pipeline import Pipeline, Profile, _config_path
 CLOSED_LOOP = Profile(name="closed-loop", train_scenes=64, val_scenes=0,
                       pretrain_overrides=("trainer.max_steps=400",), methods=())
 
+# Post-training the goal model (``goal_posttrain``): the open-loop pipeline's configs on the 64
+# pre-training scenes; a 15% subset (~10 scenes, as the small profile's 10% of 100) and, for GRBO,
+# the KL weight 0.03 that the small profile's beta sweep found best on held-out scenes
+GOAL_POSTTRAIN_OVERRIDES = {"grbo": ("data.subset=0.15", "beta=0.03"), "catk": ("data.subset=0.15",)}
+
 
 def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: str = "cpu",
                           synthetic_per_type: int = 4, synthetic_seed: int = 100, study_cfg: Any = None,
-                          profile: Profile = CLOSED_LOOP, others: str = "policy") -> dict[str, Any]:
+                          profile: Profile = CLOSED_LOOP, others: str = "policy",
+                          goal_posttrain: str | None = None,
+                          posttrain_overrides: tuple[str, ...] = ()) -> dict[str, Any]:
     """Run (or resume) the closed-loop study into ``out``; returns the stage record. Defaults:
     3 seeds, agents cropped to 30 m around the ego (CPU time), the paper's Top-K vs hybrid;
-    ``others``: "policy" (reactive sim agents) or "log" (log replay), when ``study_cfg`` is None."""
+    ``others``: "policy" (reactive sim agents) or "log" (log replay), when ``study_cfg`` is None.
+    ``goal_posttrain`` ("grbo" | "catk"): post-train the goal model first and plan with that one.
+    Studies other than the default (imitation model, reactive others) go to ``out/study_<tag>``
+    (tags ``grbo``, ``log``, ``grbo_log``, ...); the record's "out" names the folder."""
     from grbo.plan.study import StudyConfig
+
+    if goal_posttrain not in (None, *GOAL_POSTTRAIN_OVERRIDES):
+        raise ConfigError(f"goal_posttrain={goal_posttrain!r}: choose one of {', '.join(GOAL_POSTTRAIN_OVERRIDES)}")
 
     cfg = study_cfg if study_cfg is not None else StudyConfig(seeds=(0, 1, 2), crop_radius=30.0, others=others)
     pipe = Pipeline(profile, out, device=device)
@@ -37,12 +52,33 @@ def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: st
         res = run_pretrain(cfg, resume=(run / "checkpoints" / "last.ckpt").exists())
         return {"checkpoint": str(res.policy_path), "steps": res.global_step}
 
+    # the default study (imitation goal model, reactive others) writes into ``out``; the others
+    # into ``out/study_<tag>``, so that they share the pre-trained model without overwriting it
+    tag = "_".join(x for x in (goal_posttrain, "log" if cfg.others == "log" else None) if x)
+    study_out = out / f"study_{tag}" if tag else out
+
     def study(checkpoint: str) -> dict[str, Any]:
         from grbo.plan.study import run_closed_loop_study
 
         summary = run_closed_loop_study(checkpoint, data=real_data, synthetic=synthetic_per_type,
-                                        synthetic_seed=synthetic_seed, out_dir=out, device=device, cfg=cfg)
-        return {"summary": str(out / "summary.json"), "rows": len(summary.get("rows", []))}
+                                        synthetic_seed=synthetic_seed, out_dir=study_out, device=device, cfg=cfg)
+        return {"summary": str(study_out / "summary.json"), "out": str(study_out),
+                "rows": len(summary.get("rows", []))}
+
+    def posttrain(method: str, init: str) -> dict[str, Any]:
+        from grbo.train.config import load_config
+        from grbo.train.posttrain import posttrain as run_posttrain
+        from grbo.train.posttrain_config import PosttrainConfig
+
+        run = out / "runs" / f"goal_{method}"
+        overrides = [f"method={method}", f"data.synthetic.num_scenes={profile.train_scenes}", "data.synthetic.seed=0",
+                     *GOAL_POSTTRAIN_OVERRIDES[method], *posttrain_overrides]
+        cfg = load_config(PosttrainConfig, _config_path(f"configs/experiment/pipeline_{method}.yaml"), overrides)
+        res = run_posttrain(cfg, init, run, resume=(run / "checkpoints" / "last.pt").exists())
+        return {"checkpoint": str(res.checkpoint), "run_dir": str(run), "last": res.last_row}
 
     ckpt = pipe.stage("pretrain_goal", pretrain)["checkpoint"]
-    return pipe.stage("closed_loop_study", lambda: study(ckpt))
+    if goal_posttrain is not None:
+        init = ckpt
+        ckpt = pipe.stage(f"posttrain_goal_{goal_posttrain}", lambda: posttrain(goal_posttrain, init))["checkpoint"]
+    return pipe.stage("closed_loop_study" + (f"_{tag}" if tag else ""), lambda: study(ckpt))
