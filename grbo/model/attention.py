@@ -48,7 +48,7 @@ def radius_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighb
             bad = bad | (rows.unsqueeze(1) == torch.arange(n_keys, device=d2.device)).unsqueeze(0)
         keys = torch.arange(n_keys, device=d2.device).expand_as(d2)
         val, idx = tie_broken(d2.masked_fill(bad, float("inf")), keys).topk(n, dim=-1, largest=False, sorted=True)
-        ok = torch.isfinite(val)
+        ok = val < EXCLUDED_KEY
         idx_parts.append(idx.masked_fill(~ok, 0))
         mask_parts.append(ok)
     idx, mask = torch.cat(idx_parts, 1), torch.cat(mask_parts, 1)
@@ -57,11 +57,16 @@ def radius_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighb
 
 
 def tie_broken(d2: Tensor, key_index: Tensor) -> Tensor:
-    """Squared distances [..., N] (float32, inf = excluded) as float64 sort keys that order equal
-    distances by key index (lower first) and distinct float32 distances as before, so that the
-    nearest-n choice is the same whatever the search (full or grid) and the candidate order."""
-    d = d2.double()
-    return d + (d + 1e-30) * key_index.to(torch.float64) * 2.0 ** -40
+    """Squared distances [..., N] (inf = excluded) as int64 sort keys: the float32 bit pattern of
+    the distance (monotonic for values >= 0) in the high 32 bits and the key index in the low
+    ones, so that equal distances order by key index (lower first) and the nearest-n choice is the
+    same whatever the search (full or grid) and the candidate order. Keys below ``EXCLUDED_KEY``
+    are finite distances. (An integer top-k is about twice as fast as a float64 one on CPUs.)"""
+    bits = d2.float().contiguous().view(torch.int32).to(torch.int64)
+    return (bits << 32) | key_index.to(torch.int64)
+
+
+EXCLUDED_KEY = 0x7F800000 << 32  # tie_broken of +inf with key index 0
 
 
 def gather_rows(values: Tensor, idx: Tensor) -> Tensor:

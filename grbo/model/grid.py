@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from grbo.model.attention import radius_neighbors, tie_broken
+from grbo.model.attention import EXCLUDED_KEY, radius_neighbors, tie_broken
 
 MAX_CELLS = 1 << 20  # per scene; a wider key spread falls back to the full search
 _SLACK = 1.001  # cells a hair wider than the radius: float rounding never hides a neighbour
@@ -118,7 +118,7 @@ def grid_radius_neighbors(query_xy: Tensor, key_xy: Tensor, grid: GridIndex, rad
             bad = bad | (cand == rows)
         val, pos = tie_broken(d2.masked_fill(bad, float("inf")), cand.clamp(min=0)).topk(
             n, dim=-1, largest=False, sorted=True)
-        ok = torch.isfinite(val)
+        ok = val < EXCLUDED_KEY
         idx_parts.append(cand.gather(-1, pos).masked_fill(~ok, 0))
         mask_parts.append(ok)
     idx, mask = torch.cat(idx_parts, 1), torch.cat(mask_parts, 1)
