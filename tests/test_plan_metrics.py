@@ -12,6 +12,7 @@ from grbo.metrics.closed_loop import (
     SceneMetrics,
     aggregate,
     mean_abs_accel,
+    paired_differences,
     plan_consistency,
     progress_ratio,
     route_arclength,
@@ -106,3 +107,22 @@ def test_aggregate_mean_std_over_scenes_and_seeds():
     assert out["topk"]["accel_std"] == pytest.approx(0.5)
     assert out["topk"]["collision_rate"] == pytest.approx(0.5)
     assert (out["topk"]["scenes"], out["topk"]["seeds"], out["hybrid"]["progress_std"]) == (1, 2, 0.0)
+
+
+def test_paired_differences_match_episodes_by_scene_and_seed():
+    def row(sid, strategy, seed, progress, accel, collision=False, kind="straight"):
+        return SceneMetrics(sid, kind, strategy, seed, progress, accel, collision, False, 1.0, 0.1)
+
+    rows = [row("a", "topk", 0, 0.2, 1.0, True), row("a", "hybrid", 0, 0.5, 0.8),
+            row("b", "topk", 0, 0.9, 1.2), row("b", "hybrid", 0, 0.8, 1.0),
+            row("c", "topk", 0, 0.4, 1.0), row("c", "hybrid", 0, 0.4, 1.3),
+            row("d", "hybrid", 0, 1.0, 0.1),  # no Top-K episode: not paired
+            row("e", "topk", 0, 0.1, 1.0, kind="right_turn")]
+    (out,) = paired_differences(rows)
+    assert (out["strategy"], out["scene_type"], out["n"]) == ("hybrid", "straight", 3)
+    assert out["d_progress_mean"] == pytest.approx((0.3 - 0.1 + 0.0) / 3)
+    d = torch.tensor([0.3, -0.1, 0.0], dtype=torch.float64)
+    assert out["d_progress_se"] == pytest.approx(float(d.std() / math.sqrt(3)))
+    assert out["d_accel_mean"] == pytest.approx((-0.2 - 0.2 + 0.3) / 3)
+    assert out["d_collision_mean"] == pytest.approx(-1 / 3)
+    assert out["progress_wins"] == pytest.approx((1 + 0 + 0.5) / 3)

@@ -37,6 +37,13 @@ def test_study_writes_summary_table_csv_and_gif(tmp_path):
     table = (tmp_path / "table.md").read_text()
     assert table.count("| straight (1 scenes x 2 seeds) |") == 4 and "Hybrid Warm-K/Top-K+adaptive" in table
     assert (tmp_path / "gifs" / "four_way_straight.gif").stat().st_size > 10_000
+    paired = {(r["strategy"], r["scene_type"]): r for r in on_disk["paired"]}
+    assert len(paired) == 6 and all(r["n"] == 2 for r in paired.values())  # 3 strategies x 2 types, 2 seeds
+    by = {(r["strategy"], r["scene_type"]): r for r in rows}
+    for (strategy, kind), r in paired.items():  # paired mean = difference of means when every episode pairs
+        want = by[(strategy, kind)]["progress_mean"] - by[("topk", kind)]["progress_mean"]
+        assert r["d_progress_mean"] == pytest.approx(want, abs=1e-9)
+    assert "Paired against Top-K" in table and table.count("| straight | ") == 3
     assert json.loads((tmp_path / "scenes.json").read_text())["right_turn"] == ["four_way_right"]
 
 

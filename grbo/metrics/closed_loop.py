@@ -144,3 +144,38 @@ def aggregate(rows: Iterable[SceneMetrics]) -> list[dict]:
             "scenes": len({r.scenario_id for r in rs}), "seeds": len({r.seed for r in rs}), "n": len(rs),
         })
     return out
+
+
+def paired_differences(rows: Iterable[SceneMetrics], baseline: str = "topk") -> list[dict]:
+    """Each strategy against ``baseline`` on the same (scene, seed) episodes, per scene type.
+
+    Scenes differ far more than strategies do (progress spans 0-100% across scenes), so the
+    per-episode difference is the sharper comparison. Returns rows ``{strategy, scene_type, n,
+    d_progress_mean, d_progress_se, d_accel_mean, d_accel_se, d_collision_mean, progress_wins}``:
+    mean and standard error (std / sqrt(n)) of strategy minus baseline over the n matched
+    episodes, and the share of episodes where the strategy made more progress (ties count half).
+    """
+    rows = list(rows)
+    base = {(r.scene_type, r.scenario_id, r.seed): r for r in rows if r.strategy == baseline}
+    groups: dict[tuple[str, str], list[tuple[SceneMetrics, SceneMetrics]]] = {}
+    for r in rows:
+        b = base.get((r.scene_type, r.scenario_id, r.seed))
+        if r.strategy != baseline and b is not None:
+            groups.setdefault((r.strategy, r.scene_type), []).append((r, b))
+    out = []
+    for (strategy, scene_type), pairs in groups.items():
+        dp, dp_se = _mean_se([r.progress - b.progress for r, b in pairs])
+        da, da_se = _mean_se([r.accel - b.accel for r, b in pairs])
+        dc, _ = _mean_se([float(r.collision) - float(b.collision) for r, b in pairs])
+        wins = sum(1.0 if r.progress > b.progress else 0.5 if r.progress == b.progress else 0.0 for r, b in pairs)
+        out.append({"strategy": strategy, "scene_type": scene_type, "baseline": baseline, "n": len(pairs),
+                    "d_progress_mean": dp, "d_progress_se": dp_se, "d_accel_mean": da, "d_accel_se": da_se,
+                    "d_collision_mean": dc, "progress_wins": wins / len(pairs)})
+    return out
+
+
+def _mean_se(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error (sample std / sqrt(n); NaN for n < 2)."""
+    d = torch.tensor(values, dtype=torch.float64)
+    se = float(d.std(unbiased=True) / math.sqrt(len(d))) if len(d) > 1 else math.nan
+    return float(d.mean()), se

@@ -24,7 +24,7 @@ import torch
 from grbo.data.scenario import Scenario
 from grbo.errors import ConfigError
 from grbo.fsutil import atomic_write_json, atomic_write_text
-from grbo.metrics.closed_loop import SceneMetrics, aggregate
+from grbo.metrics.closed_loop import SceneMetrics, aggregate, paired_differences
 from grbo.plan.cost import SimStepCost, episode_metrics
 from grbo.plan.planner import ClosedLoopPlanner, PlannerConfig, PlanResult
 from grbo.plan.scenes import classify_scene
@@ -186,6 +186,22 @@ def markdown_table(summary: Sequence[dict], baseline: str = "topk") -> str:
     return "\n".join(lines) + "\n"
 
 
+def paired_table(paired: Sequence[dict]) -> str:
+    """Per-episode differences against Top-K (``paired_differences``): mean +- standard error."""
+    lines = ["Paired against Top-K on the same scenes and seeds (strategy minus Top-K, mean ± s.e.):", "",
+             "| scene | strategy | episodes | progress (points) | accel. (m/s^2) | collision (points) | "
+             "more progress in |", "|---|---|---|---|---|---|---|"]
+    for r in sorted(paired, key=lambda r: (r["scene_type"], r["strategy"])):
+        kind, *opts = r["strategy"].split("+")
+        name = "+".join([LABELS.get(kind, kind), *opts])
+        se_p = "n/a" if r["d_progress_se"] is None else f"{100 * r['d_progress_se']:.1f}"
+        se_a = "n/a" if r["d_accel_se"] is None else f"{r['d_accel_se']:.2f}"
+        lines.append(f"| {r['scene_type']} | {name} | {r['n']} | {100 * r['d_progress_mean']:+.1f} ± {se_p} | "
+                     f"{r['d_accel_mean']:+.2f} ± {se_a} | {100 * r['d_collision_mean']:+.1f} | "
+                     f"{100 * r['progress_wins']:.0f}% |")
+    return "\n".join(lines) + "\n"
+
+
 def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.2f}"
 
@@ -207,9 +223,12 @@ def write_outputs(out_dir: str | Path, rows: Sequence[SceneMetrics], config: dic
         w.writeheader()
         w.writerows(per)
     atomic_write_text(out / "per_scene.csv", buf.getvalue())
-    summary = {"rows": summary_rows(rows), "config": config}
+    paired = [{k: _clean(v) for k, v in r.items()} for r in paired_differences(rows)]
+    summary = {"rows": summary_rows(rows), "paired": paired, "config": config}
     atomic_write_json(out / "summary.json", summary)
     table = markdown_table(summary["rows"])
+    if paired:
+        table += "\n" + paired_table(paired)
     atomic_write_text(out / "table.md", "# Closed-loop planning\n\n" + table)
     if kept:
         by_id = {s.scenario_id[0]: s for s, _ in scenes}
