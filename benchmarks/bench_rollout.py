@@ -17,6 +17,7 @@ import argparse
 import cProfile
 import json
 import os
+import platform
 import pstats
 import resource
 import subprocess
@@ -220,7 +221,8 @@ def main() -> None:
     g = 8 if args.quick else 32
     t = str(args.threads)
     result: dict = {
-        "model": "nano (random weights)", "torch_threads": args.threads, "device": "cpu",
+        "model": "nano (random weights)", "torch_threads": args.threads, "device": "cpu", "cpu": _cpu_name(),
+        "precisions": list(_precisions()),
         "gpu": "none lent to this task", "catk_reference_agent_token_steps_per_s": CATK_RATE,
         "rollout": [], "speedup_vs_catk": {},
     }
@@ -230,7 +232,7 @@ def main() -> None:
     if args.real_only:
         return _real_scenes(result, out, t, stem)
     for a in (16, 64, 128):  # results are written after every run (a killed run keeps its figures)
-        for prec in ("fp32", "bf16"):  # side by side, same scene and seed
+        for prec in _precisions():  # side by side, same scene and seed
             r = _subprocess(["--agents", str(a), "--rollouts", str(g), "--mode", "cached", "--threads", t,
                              "--precision", prec])
             r["load_average_after"] = os.getloadavg()[0]
@@ -252,22 +254,40 @@ def main() -> None:
 
 
 def _real_scenes(result: dict, out: Path, threads: str, stem: str) -> None:
-    """CAT-K's own setting: every real scene, 32 rollouts x 16 steps, exact fp32 and bf16, and bf16
-    with 1024-point edge lookup tables (the fastest inference setting), side by side."""
-    for prec, table in (("fp32", 0), ("bf16", 0), ("bf16", 1024)):
-        r = _subprocess(["--real", "--threads", threads, "--precision", prec, "--table", str(table)])
-        if r:
-            r["load_average_after"] = os.getloadavg()[0]
-            r["speedup_vs_catk_median"] = round(CATK_SCENE_S / r["median_wall_s"], 2)
-            result["real_scenes"].append(r)
-            _write(out, result, stem)
+    """CAT-K's own setting: every real scene, 32 rollouts x 16 steps, exact and with 1024-point edge
+    lookup tables, in fp32 and (where the CPU has native bfloat16) bf16, side by side."""
+    for prec in _precisions():
+        for table in (0, 1024):
+            r = _subprocess(["--real", "--threads", threads, "--precision", prec, "--table", str(table)])
+            if r:
+                r["load_average_after"] = os.getloadavg()[0]
+                r["speedup_vs_catk_median"] = round(CATK_SCENE_S / r["median_wall_s"], 2)
+                result["real_scenes"].append(r)
+                _write(out, result, stem)
+
+
+def _precisions() -> tuple[str, ...]:
+    """fp32, plus bf16 where the CPU runs it natively (elsewhere torch emulates it, ~9x slower)."""
+    from grbo.hardware import cpu_has_fast_bf16
+
+    return ("fp32", "bf16") if cpu_has_fast_bf16() else ("fp32",)
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _write(out: Path, result: dict, stem: str = "bench_rollout") -> None:
     from grbo.fsutil import atomic_write_json, atomic_write_text
 
     atomic_write_json(out / f"{stem}.json", result)
-    lines = ["# bench_rollout", "", f"nano, {result['torch_threads']} torch threads, CPU", "",
+    lines = ["# bench_rollout", "", f"nano, {result['torch_threads']} torch threads, CPU {result.get('cpu', '?')}", "",
              "| agents | precision | rollouts | wall s | cpu s | agent-token-steps/s (wall) | per cpu-s | x CAT-K | "
              "peak RSS MB | load avg |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rollout"]:

@@ -108,3 +108,13 @@ def test_cli_end_to_end_on_written_scenes(tmp_path, capsys):
     assert sorted((r["strategy"], r["scene_type"]) for r in summary["rows"]) == [
         ("hybrid", "right_turn"), ("hybrid", "straight"), ("topk", "right_turn"), ("topk", "straight")]
     assert json.loads((out / "scenes.json").read_text())["straight"] == ["four_way_straight"]
+
+
+def test_edge_tables_reach_the_candidate_rollouts():
+    from grbo.plan.study import planner_for
+
+    cfg = StudyConfig(edge_table_size=1024)
+    assert planner_for(ConstantVelocityPolicy(grid_vocab()), "hybrid", cfg).source.engine.edge_table_size == 1024
+    assert planner_for(ConstantVelocityPolicy(grid_vocab()), "topk", StudyConfig()).source.engine.edge_table_size == 0
+    with pytest.raises(ConfigError, match="edge_table_size=1"):
+        StudyConfig(edge_table_size=1)

@@ -54,6 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--others", choices=("policy", "log"), default="policy")
     p.add_argument("--crop", type=float, default=None, metavar="M",
                    help="simulate only agents that come within M metres of the logged SDC (CPU budget)")
+    p.add_argument("--edge-table", type=int, default=0, metavar="N",
+                   help="read the edge embeddings of the candidate rollouts from N-point lookup tables "
+                        "(faster; 1024 changes token probabilities by ~3e-5); 0 = exact")
     p.add_argument("--seeds", type=_ints, default=(0, 1, 2), help="comma-separated seeds (default 0,1,2)")
     p.add_argument("--gif", type=int, default=2, metavar="N", help="side-by-side GIFs of the first N scenes")
     p.add_argument("--device", default="cpu")
@@ -72,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
                         w_collision=args.w_collision, w_accel=args.w_accel)
     strategies = tuple(s.strip() for s in args.strategy.split(",") if s.strip())
     cfg = StudyConfig(strategies=strategies, seeds=args.seeds, bon=bon, others=args.others,
-                      temperature=args.temperature, crop_radius=args.crop, gif_scenes=args.gif)
+                      temperature=args.temperature, crop_radius=args.crop, gif_scenes=args.gif,
+                      edge_table_size=args.edge_table)
     summary = run_closed_loop_study(args.checkpoint, data=args.data, scene_list=args.scenes,
                                     synthetic=args.synthetic, synthetic_seed=args.synthetic_seed,
                                     max_per_type=args.max_scenes, out_dir=args.out, cfg=cfg,

@@ -28,7 +28,8 @@ def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: st
                           goal_posttrain: str | None = None,
                           posttrain_overrides: tuple[str, ...] = ()) -> dict[str, Any]:
     """Run (or resume) the closed-loop study into ``out``; returns the stage record. Defaults:
-    3 seeds, agents cropped to 30 m around the ego (CPU time), the paper's Top-K vs hybrid;
+    3 seeds, agents cropped to 30 m around the ego and 1024-point edge lookup tables (CPU time;
+    ~1.5x faster rollouts, token probabilities within ~3e-5), the paper's Top-K vs hybrid;
     ``others``: "policy" (reactive sim agents) or "log" (log replay), when ``study_cfg`` is None.
     ``goal_posttrain`` ("grbo" | "catk"): post-train the goal model first and plan with that one.
     Studies other than the default (imitation model, reactive others) go to ``out/study_<tag>``
@@ -38,7 +39,8 @@ def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: st
     if goal_posttrain not in (None, *GOAL_POSTTRAIN_OVERRIDES):
         raise ConfigError(f"goal_posttrain={goal_posttrain!r}: choose one of {', '.join(GOAL_POSTTRAIN_OVERRIDES)}")
 
-    cfg = study_cfg if study_cfg is not None else StudyConfig(seeds=(0, 1, 2), crop_radius=30.0, others=others)
+    cfg = study_cfg if study_cfg is not None else StudyConfig(seeds=(0, 1, 2), crop_radius=30.0, others=others,
+                                                              edge_table_size=1024)
     pipe = Pipeline(profile, out, device=device)
 
     def pretrain() -> dict[str, Any]:

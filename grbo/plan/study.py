@@ -30,6 +30,7 @@ from grbo.plan.planner import ClosedLoopPlanner, PlannerConfig, PlanResult
 from grbo.plan.scenes import classify_scene
 from grbo.plan.source import EngineSource
 from grbo.sampling.best_of_n import BestOfNConfig
+from grbo.sim.rollout import RolloutEngine
 
 BASES = ("topk", "warmk", "hybrid")
 OPTIONS = ("global", "adaptive")
@@ -47,6 +48,7 @@ class StudyConfig:
     num_replans: int = 16
     temperature: float = 1.0
     crop_radius: float | None = None  # keep only agents that come this close (m) to the logged SDC
+    edge_table_size: int = 0  # > 0: candidate rollouts read edge embeddings from lookup tables (faster, approx.)
     gif_scenes: int = 2  # scenes with a side-by-side GIF of the first two strategies
     gif_stride: int = 2  # draw every n-th 10 Hz step
 
@@ -55,6 +57,8 @@ class StudyConfig:
             parse_strategy(s)
         if not self.seeds:
             raise ConfigError("StudyConfig.seeds: need at least one seed")
+        if self.edge_table_size < 0 or self.edge_table_size == 1:
+            raise ConfigError(f"StudyConfig.edge_table_size={self.edge_table_size}: 0 (exact) or >= 2 points")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -97,7 +101,8 @@ def planner_for(policy: Any, strategy: str, cfg: StudyConfig) -> ClosedLoopPlann
         raise ConfigError(f"strategy {strategy!r}: +adaptive needs the hybrid set "
                           "(it compares Top-K samples)")
     pcfg = PlannerConfig(strategy=base, bon=bon, others=cfg.others, num_replans=cfg.num_replans)  # type: ignore[arg-type]
-    source = EngineSource(policy, k=bon.k, temperature=cfg.temperature)
+    engine = RolloutEngine(edge_table_size=cfg.edge_table_size)
+    source = EngineSource(policy, k=bon.k, temperature=cfg.temperature, engine=engine)
     return ClosedLoopPlanner(source, SimStepCost(all_agents=bon.score == "global"), pcfg)
 
 
