@@ -10,16 +10,20 @@ from typing import Any
 
 from grbo.errors import ConfigError
 from grbo.experiments.pipeline import Pipeline, Profile, _config_path
+from grbo.experiments.profiles import PROFILES
 
 # 400 steps of 4 scenes (~25 passes over the 64 scenes; ~1 h on one shared CPU core at ~8 s a
 # step); the yaml's 1500 are for a machine with more cores
 CLOSED_LOOP = Profile(name="closed-loop", train_scenes=64, val_scenes=0,
                       pretrain_overrides=("trainer.max_steps=400",), methods=())
 
-# Post-training the goal model (``goal_posttrain``): the open-loop pipeline's configs on the 64
-# pre-training scenes; a 15% subset (~10 scenes, as the small profile's 10% of 100) and, for GRBO,
-# the KL weight 0.03 that the small profile's beta sweep found best on held-out scenes
-GOAL_POSTTRAIN_OVERRIDES = {"grbo": ("data.subset=0.15", "beta=0.03"), "catk": ("data.subset=0.15",)}
+# Post-training the goal model (``goal_posttrain``): the small open-loop profile's settings (10
+# passes, 2 scenes per iteration, RL lr 2e-3) on a 15% subset of the 64 pre-training scenes (~10
+# scenes, as the small profile's 10% of 100) and, for GRBO, the KL weight 0.03 that the small
+# profile's beta sweep found best on held-out scenes
+GOAL_POSTTRAIN_OVERRIDES = {
+    "grbo": (*PROFILES["small"].posttrain_overrides["grbo"], "data.subset=0.15", "beta=0.03"),
+    "catk": (*PROFILES["small"].posttrain_overrides["catk"], "data.subset=0.15")}
 
 
 def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: str = "cpu",
