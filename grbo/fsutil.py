@@ -20,13 +20,18 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the usual permissions
+        usual_permissions(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def usual_permissions(path: str | os.PathLike) -> None:
+    """Give a ``tempfile.mkstemp`` file (0600) the permissions a plain ``open`` would (0666 & ~umask)."""
+    os.chmod(path, 0o666 & ~_umask())
 
 
 def _umask() -> int:

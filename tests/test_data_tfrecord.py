@@ -46,6 +46,9 @@ def test_write_index_read(tmp_path):
     assert [r.data for r in tfr.iter_records(path)] == payloads
     assert tfr.read_record(path, offsets[2]) == payloads[2]
     assert os.path.getsize(path) == sum(len(p) + 16 for p in payloads)
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
 
 
 @pytest.mark.skipif(not SCENE.exists(), reason="shared WOMD scenes absent")

@@ -105,3 +105,16 @@ def test_real_scene_renders(tmp_path):
     img = imageio.imread(out)
     assert 1.0 - _share_near(img, BACKGROUND, 3) - _share_near(img, "#ffffff", 3) > 0.05
     assert _share_near(img, SDC_COLOR) > 1e-4
+
+
+def test_animation_files_get_the_usual_permissions(tmp_path):
+    import os
+
+    from grbo.viz.video import write_frames
+
+    frames = [np.full((8, 8, 3), v, dtype=np.uint8) for v in (0, 255)]
+    umask = os.umask(0o022)
+    os.umask(umask)
+    out = write_frames(frames, tmp_path / "a.gif", fps=2.0)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
+    assert [p.name for p in tmp_path.iterdir()] == ["a.gif"]  # no temporary file left behind

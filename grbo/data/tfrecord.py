@@ -24,6 +24,7 @@ from typing import BinaryIO
 import numpy as np
 
 from grbo.errors import DataError
+from grbo.fsutil import usual_permissions
 
 _POLY = 0x82F63B78  # CRC-32C (Castagnoli), reflected
 _MASK_DELTA = 0xA282EAD8
@@ -290,6 +291,7 @@ class AtomicRecordWriter:
         self._f.flush()
         os.fsync(self._f.fileno())
         self._f.close()
+        usual_permissions(self._tmp)
         os.replace(self._tmp, self.path)
         return self.path
 

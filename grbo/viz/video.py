@@ -19,6 +19,7 @@ import torch
 from grbo.constants import DT, NUM_STEPS
 from grbo.data.scenario import Scenario
 from grbo.errors import GrboError
+from grbo.fsutil import usual_permissions
 from grbo.viz.render import SceneView
 
 
@@ -99,6 +100,7 @@ def write_frames(frames: list[np.ndarray], out: str | os.PathLike, fps: float = 
             ) as wr:
                 for f in even:
                     wr.append_data(f)
+        usual_permissions(tmp)
         os.replace(tmp, out)
     except BaseException:
         if os.path.exists(tmp):
