@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "(default) or replay the log")
     p.add_argument("--goal-posttrain", choices=("grbo", "catk"), default=None,
                    help="closed-loop profile: post-train the goal model with this method on its training scenes "
-                        "before planning (GRBO at beta 0.03, 15%% subset)")
+                        "before planning (the small profile's RL settings, beta 0.1, 15%% subset)")
     p.set_defaults(func=run)
 
 

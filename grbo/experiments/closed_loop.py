@@ -19,10 +19,10 @@ CLOSED_LOOP = Profile(name="closed-loop", train_scenes=64, val_scenes=0,
 
 # Post-training the goal model (``goal_posttrain``): the small open-loop profile's settings (10
 # passes, 2 scenes per iteration, RL lr 2e-3) on a 15% subset of the 64 pre-training scenes (~10
-# scenes, as the small profile's 10% of 100) and, for GRBO, the KL weight 0.03 that the small
-# profile's beta sweep found best on held-out scenes
+# scenes, as the small profile's 10% of 100), at the paper's beta 0.1. (Beta 0.03, the best of the
+# small profile's open-loop sweep, taught this goal model to stand still: docs/planning.md.)
 GOAL_POSTTRAIN_OVERRIDES = {
-    "grbo": (*PROFILES["small"].posttrain_overrides["grbo"], "data.subset=0.15", "beta=0.03"),
+    "grbo": (*PROFILES["small"].posttrain_overrides["grbo"], "data.subset=0.15", "beta=0.1"),
     "catk": (*PROFILES["small"].posttrain_overrides["catk"], "data.subset=0.15")}
 
 

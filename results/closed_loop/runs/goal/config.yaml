@@ -57,5 +57,5 @@ trainer:
   checkpoint_every: 500
   val_every: 0
   seed: 0
-  out_dir: /work/runs/closed_loop_s3/runs/goal
+  out_dir: /work/runs/cl6/runs/goal
   progress_bar: true
