@@ -13,17 +13,16 @@ from grbo.experiments.pipeline import Pipeline, Profile, _config_path
 from grbo.experiments.profiles import PROFILES
 
 # 400 steps of 4 scenes (~25 passes over the 64 scenes; ~1 h on one shared CPU core at ~8 s a
-# step); the yaml's 1500 are for a machine with more cores
+# step); the yaml's 1500 are for a machine with more cores. Post-training the goal model
+# (``goal_posttrain``): the small open-loop profile's settings (10 passes, 2 scenes per iteration,
+# RL lr 2e-3) on a 15% subset of the 64 pre-training scenes (~10 scenes, as the small profile's 10%
+# of 100), at the paper's beta 0.1. (Beta 0.03, the best of the small profile's open-loop sweep,
+# taught this goal model to stand still: docs/planning.md.)
 CLOSED_LOOP = Profile(name="closed-loop", train_scenes=64, val_scenes=0,
-                      pretrain_overrides=("trainer.max_steps=400",), methods=())
-
-# Post-training the goal model (``goal_posttrain``): the small open-loop profile's settings (10
-# passes, 2 scenes per iteration, RL lr 2e-3) on a 15% subset of the 64 pre-training scenes (~10
-# scenes, as the small profile's 10% of 100), at the paper's beta 0.1. (Beta 0.03, the best of the
-# small profile's open-loop sweep, taught this goal model to stand still: docs/planning.md.)
-GOAL_POSTTRAIN_OVERRIDES = {
-    "grbo": (*PROFILES["small"].posttrain_overrides["grbo"], "data.subset=0.15", "beta=0.1"),
-    "catk": (*PROFILES["small"].posttrain_overrides["catk"], "data.subset=0.15")}
+                      pretrain_overrides=("trainer.max_steps=400",), methods=(),
+                      posttrain_overrides={
+                          "grbo": (*PROFILES["small"].posttrain_overrides["grbo"], "data.subset=0.15", "beta=0.1"),
+                          "catk": (*PROFILES["small"].posttrain_overrides["catk"], "data.subset=0.15")})
 
 
 def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: str = "cpu",
@@ -40,8 +39,8 @@ def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: st
     (tags ``grbo``, ``log``, ``grbo_log``, ...); the record's "out" names the folder."""
     from grbo.plan.study import StudyConfig
 
-    if goal_posttrain not in (None, *GOAL_POSTTRAIN_OVERRIDES):
-        raise ConfigError(f"goal_posttrain={goal_posttrain!r}: choose one of {', '.join(GOAL_POSTTRAIN_OVERRIDES)}")
+    if goal_posttrain not in (None, *profile.posttrain_overrides):
+        raise ConfigError(f"goal_posttrain={goal_posttrain!r}: choose one of {', '.join(profile.posttrain_overrides)}")
 
     cfg = study_cfg if study_cfg is not None else StudyConfig(seeds=(0, 1, 2), crop_radius=30.0, others=others,
                                                               edge_table_size=1024)
@@ -71,20 +70,10 @@ def reproduce_closed_loop(out: Path, *, real_data: str | None = None, device: st
         return {"summary": str(study_out / "summary.json"), "out": str(study_out),
                 "rows": len(summary.get("rows", []))}
 
-    def posttrain(method: str, init: str) -> dict[str, Any]:
-        from grbo.train.config import load_config
-        from grbo.train.posttrain import posttrain as run_posttrain
-        from grbo.train.posttrain_config import PosttrainConfig
-
-        run = out / "runs" / f"goal_{method}"
-        overrides = [f"method={method}", f"data.synthetic.num_scenes={profile.train_scenes}", "data.synthetic.seed=0",
-                     *GOAL_POSTTRAIN_OVERRIDES[method], *posttrain_overrides]
-        cfg = load_config(PosttrainConfig, _config_path(f"configs/experiment/pipeline_{method}.yaml"), overrides)
-        res = run_posttrain(cfg, init, run, resume=(run / "checkpoints" / "last.pt").exists())
-        return {"checkpoint": str(res.checkpoint), "run_dir": str(run), "last": res.last_row}
-
     ckpt = pipe.stage("pretrain_goal", pretrain)["checkpoint"]
     if goal_posttrain is not None:
         init = ckpt
-        ckpt = pipe.stage(f"posttrain_goal_{goal_posttrain}", lambda: posttrain(goal_posttrain, init))["checkpoint"]
+        scenes = {"synthetic": {"num_scenes": profile.train_scenes, "seed": 0}}  # the pre-training scenes
+        ckpt = pipe.stage(f"posttrain_goal_{goal_posttrain}", lambda: pipe.posttrain(
+            goal_posttrain, init, scenes, extra=posttrain_overrides, run=f"goal_{goal_posttrain}"))["checkpoint"]
     return pipe.stage("closed_loop_study" + (f"_{tag}" if tag else ""), lambda: study(ckpt))

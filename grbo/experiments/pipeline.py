@@ -107,14 +107,19 @@ class Pipeline:
     def posttrain(self, method: str, init: str, data: dict[str, Any], extra: tuple[str, ...] = (),
                   run: str | None = None) -> dict[str, Any]:
         """Post-train ``method`` ("grbo", "catk+grbo", ...) from ``init`` into ``runs/<run>`` (default:
-        the method's name); ``extra`` overrides go last (the beta sweep's ``beta=...``)."""
+        the method's name) on ``data``: {"train": path} (``make_data``) or {"synthetic": {"num_scenes": n,
+        "seed": s}} (generated in memory); ``extra`` overrides go last (the beta sweep's ``beta=...``)."""
         from grbo.train.config import load_config
         from grbo.train.posttrain import posttrain
         from grbo.train.posttrain_config import PosttrainConfig
 
         base = method.split("+")[-1]
         run_dir = self.out / "runs" / (run or method.replace("+", "_"))
-        overrides = [f"method={base}", f"data.train=[{data['train']}]",
+        if "synthetic" in data:
+            scenes = [f"data.synthetic.{k}={v}" for k, v in data["synthetic"].items()]
+        else:
+            scenes = [f"data.train=[{data['train']}]"]
+        overrides = [f"method={base}", *scenes,
                      *self.p.posttrain_overrides.get(base, ()), *self.p.posttrain_overrides.get(method, ()), *extra]
         cfg = load_config(PosttrainConfig, _config_path(f"configs/experiment/pipeline_{base}.yaml"), overrides)
         res = posttrain(cfg, init, run_dir, resume=(run_dir / "checkpoints" / "last.pt").exists())
