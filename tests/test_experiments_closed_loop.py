@@ -49,5 +49,7 @@ def test_closed_loop_profile_post_trains_the_goal_model_and_plans_with_it(tmp_pa
     assert b.cfg.use_goal
     moved = max(float((p - q).detach().abs().max()) for p, q in zip(a.parameters(), b.parameters(), strict=True))
     assert moved > 0  # one GRBO step changed the weights the planner uses
-    with pytest.raises(Exception, match="goal_posttrain"):
+    from grbo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="goal_posttrain='reinforce'"):
         reproduce_closed_loop(tmp_path, study_cfg=cfg, profile=prof, goal_posttrain="reinforce")

@@ -120,7 +120,8 @@ class Pipeline:
         else:
             scenes = [f"data.train=[{data['train']}]"]
         overrides = [f"method={base}", *scenes,
-                     *self.p.posttrain_overrides.get(base, ()), *self.p.posttrain_overrides.get(method, ()), *extra]
+                     *self.p.posttrain_overrides.get(base, ()),
+                     *(self.p.posttrain_overrides.get(method, ()) if method != base else ()), *extra]
         cfg = load_config(PosttrainConfig, _config_path(f"configs/experiment/pipeline_{base}.yaml"), overrides)
         res = posttrain(cfg, init, run_dir, resume=(run_dir / "checkpoints" / "last.pt").exists())
         return {"checkpoint": str(res.checkpoint), "run_dir": str(run_dir), "last": res.last_row}
