@@ -72,10 +72,12 @@ LOSS_BOUND, ACC_BOUND = 2.0, 0.53
 
 
 @pytest.mark.slow
-def test_overfitting_four_synthetic_scenes(vocab_path, tmp_path):
+@pytest.mark.parametrize("extra", [(), ("model.edge_table_size=1024",)], ids=["exact", "edge_tables"])
+def test_overfitting_four_synthetic_scenes(vocab_path, tmp_path, extra):
     # 4 scenes, one batch of 4 per step. Chance level is ln(128) = 4.85 nats; always predicting the
-    # most frequent (stationary) token scores about 0.45 accuracy on these scenes.
-    res = run_pretrain(make_cfg(vocab_path, tmp_path / "overfit", *OVERFIT))
+    # most frequent (stationary) token scores about 0.45 accuracy on these scenes. Training through
+    # the interpolated edge tables (the fast option) must learn as well as the exact embeddings.
+    res = run_pretrain(make_cfg(vocab_path, tmp_path / "overfit", *OVERFIT, *extra))
     rows = read_log(tmp_path / "overfit")[0]
     loss = [float(r["train/loss"]) for r in rows]
     acc = [float(r["train/acc"]) for r in rows]

@@ -39,13 +39,13 @@ from grbo.model.config import ModelConfig
 from grbo.model.embed import FourierEmbedding, FourierTable, MLPEmbedding, MLPLayer, init_weights
 from grbo.model.grid import maybe_grid, search_neighbors
 from grbo.model.inputs import PolicyInputs
+from grbo.model.packed import Bucket, RelTable, attend, plan_buckets, real_edge_positions
 from grbo.model.record import StepRecord, context_from_record, expand_record
 from grbo.model.state import LAYER_MODULES, DecodeCache, Edges, MapEncoding, TeacherContext
 
 NUM_POINT_TYPES, NUM_POLYGON_CLASSES, NUM_LIGHT_CLASSES = 10, 4, 5
 NUM_AGENT_KINDS = 4  # AgentKind incl. OTHER
 NUM_VOCAB_TYPES = 3
-_COMPACT_BELOW = 0.5  # embed only the real edges when fewer than this share of slots are real
 
 
 class SmartPolicy(nn.Module):
@@ -144,10 +144,15 @@ class SmartPolicy(nn.Module):
         src = gather_rows(pose, idx)  # [B, S, n, 3]
         feat = edge_features(src, pose.unsqueeze(2))
         rel = self._edge_embedding(self.map_rel_emb, feat, mask, self._edge_table("map"))
+        b, s, h = x.shape
+        flat_idx = (idx + (torch.arange(b, device=idx.device) * s).view(b, 1, 1)).reshape(b * s, -1)
+        buckets = plan_buckets(torch.arange(b * s, device=idx.device), flat_idx, mask.reshape(b * s, -1),
+                               rel.with_pos(rel.pos.reshape(b * s, -1)), valid)
+        x = x.reshape(b * s, h)
         for layer in self.map_layers:
             k, v = layer.project_source(x)
-            x = layer(x, gather_rows(k, idx), gather_rows(v, idx), rel, mask)
-        x = masked_fill_rows(x, valid)
+            x = attend(layer, x, k, v, buckets)
+        x = masked_fill_rows(x.reshape(b, s, h), valid)
         grid = maybe_grid(xy, valid, c.pl2a_radius)
         return MapEncoding(feat=x, pose=pose, valid=valid, kv=self._map_kv(x), grid=grid)
 
@@ -173,9 +178,8 @@ class SmartPolicy(nn.Module):
         else:
             map_enc = dataclasses.replace(context.map_enc, kv=self._map_kv(context.map_enc.feat))
 
-        def temporal_kv(layer_i: int, xs: Tensor, src: Tensor) -> tuple[Tensor, Tensor]:
-            k, v = self.t_layers[layer_i].project_source(xs)
-            return k[:, :, src], v[:, :, src]
+        def temporal_kv(layer_i: int, xs: Tensor) -> tuple[Tensor, Tensor]:
+            return self.t_layers[layer_i].project_source(xs)
 
         x = self._layers(context.x, context.edges, temporal_kv, map_enc, context.group_size)
         return self._logits(x, inp.pose, inp.goal.unsqueeze(2), inp.goal_valid.unsqueeze(2))
@@ -243,11 +247,11 @@ class SmartPolicy(nn.Module):
         slot = torch.tensor([t], device=x.device)
         t_edges = self._temporal_edges(pose_d, cache.keep[:, :, t:t + 1], cache.pose, cache.keep, slot)
 
-        def temporal_kv(layer_i: int, xs: Tensor, src: Tensor) -> tuple[Tensor, Tensor]:
+        def temporal_kv(layer_i: int, xs: Tensor) -> tuple[Tensor, Tensor]:
             k, v = self.t_layers[layer_i].project_source(xs)  # [N, A, 1, inner]
             cache.k_t[layer_i][:, :, t] = k[:, :, 0]
             cache.v_t[layer_i][:, :, t] = v[:, :, 0]
-            return cache.k_t[layer_i][:, :, src], cache.v_t[layer_i][:, :, src]
+            return cache.k_t[layer_i], cache.v_t[layer_i]
 
         edges = self._edges(pose_d, valid_d, t_edges, cache.map_enc, cache.group_size, cache.tables or {})
         if cache.record is not None:
@@ -315,18 +319,18 @@ class SmartPolicy(nn.Module):
         return emb.tabulate([0.0, -math.pi, -math.pi], [radius, math.pi, math.pi], c.edge_table_size)
 
     def _edge_embedding(self, emb: FourierEmbedding, feat: Tensor, mask: Tensor,
-                        table: FourierTable | None = None) -> Tensor:
-        """Normalised relative embedding of edges: feat [..., n, D], mask [..., n] -> [..., n, h].
-        Where most neighbour slots are padding, only the real edges are embedded (zeros elsewhere).
-        With ``cfg.recompute_edges`` training recomputes the embedding MLPs in backward
-        (``recompute.embed_edges``: same values, far less memory)."""
+                        table: FourierTable | None = None) -> RelTable:
+        """Normalised relative embedding of the real edges: feat [..., n, D], mask [..., n] -> a
+        RelTable (pos [..., n]); padding columns are not embedded. With ``cfg.recompute_edges``
+        training recomputes the embedding MLPs in backward (``recompute.embed_edges``: same values,
+        far less memory)."""
         from grbo.model.recompute import embed_edges
 
-        rc = self.cfg.recompute_edges
-        if mask.numel() and float(mask.float().mean()) < _COMPACT_BELOW:
-            rel = embed_edges(emb, feat[mask], table, recompute=rc)
-            return rel.new_zeros(*mask.shape, rel.shape[-1]).index_put((mask,), rel)
-        return embed_edges(emb, feat, table, recompute=rc)
+        real = feat[mask]  # [E, D]
+        if real.shape[0] == 0:
+            real = feat.new_zeros(1, feat.shape[-1])
+        rows = embed_edges(emb, real, table, recompute=self.cfg.recompute_edges)
+        return RelTable(rows, real_edge_positions(mask))
 
     def _edges(self, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor], map_enc: MapEncoding,
                group_size: int, tables: dict[str, FourierTable | None]) -> Edges:
@@ -351,29 +355,54 @@ class SmartPolicy(nn.Module):
         src = gather_rows(a_pose, a_idx)
         a_feat = edge_features(src, a_pose.unsqueeze(-2))
         t_src, t_mask, t_feat = t_edges
-        return Edges(t_src=t_src, t_mask=t_mask, t_rel=self._edge_embedding(self.t_rel_emb, t_feat, t_mask),
+        return Edges(valid=valid, t_src=t_src, t_mask=t_mask,
+                     t_rel=self._edge_embedding(self.t_rel_emb, t_feat, t_mask),
                      m_idx=m_idx, m_mask=m_mask,
                      m_rel=self._edge_embedding(self.pl2a_rel_emb, m_feat, m_mask, tables.get("pl2a")),
                      a_idx=a_idx, a_mask=a_mask,
                      a_rel=self._edge_embedding(self.a2a_rel_emb, a_feat, a_mask, tables.get("a2a")))
 
     def _layers(self, x: Tensor, e: Edges, temporal_kv: Any, map_enc: MapEncoding, group_size: int) -> Tensor:
-        """All agent layers. x [R, A, T, h] (R = b * group_size rows, rows of one scene contiguous);
-        ``temporal_kv(layer, x, src)`` gives gathered temporal keys/values [R, A, T, span, inner].
-        -> [R, A, T, h]."""
+        """All agent layers over the valid agent slots (``grbo.model.packed``). x [R, A, T, h]
+        (R = b * group_size rows, rows of one scene contiguous); ``temporal_kv(layer, x)`` gives the
+        temporal key / value tables [R, A, T', inner] (T' slots that ``e.t_src`` indexes).
+        -> [R, A, T, h] (invalid slots keep their input)."""
         r, a, t, h = x.shape
-        b = r // group_size
+        plans: list[list[Bucket]] = []
+        x = x.reshape(-1, h)
         for i in range(self.cfg.num_agent_layers):
-            k, v = temporal_kv(i, x, e.t_src)
-            x = self.t_layers[i](x, k, v, e.t_rel, e.t_mask)
+            k, v = temporal_kv(i, x.view(r, a, t, h))
+            plans = plans or self._agent_buckets(e, map_enc, r, a, t, k.shape[2])
+            x = attend(self.t_layers[i], x, k.reshape(-1, k.shape[-1]), v.reshape(-1, v.shape[-1]), plans[0])
             km, vm = map_enc.kv[i]
-            xm = x.reshape(b, -1, h)
-            x = self.pl2a_layers[i](xm, gather_rows(km, e.m_idx), gather_rows(vm, e.m_idx), e.m_rel, e.m_mask)
-            xa = x.reshape(r, a, t, h).transpose(1, 2).reshape(r * t, a, h)
-            k, v = self.a2a_layers[i].project_source(xa)
-            xa = self.a2a_layers[i](xa, gather_rows(k, e.a_idx), gather_rows(v, e.a_idx), e.a_rel, e.a_mask)
-            x = xa.reshape(r, t, a, h).transpose(1, 2)
-        return x
+            x = attend(self.pl2a_layers[i], x, km.reshape(-1, km.shape[-1]), vm.reshape(-1, vm.shape[-1]), plans[1])
+            k, v = self.a2a_layers[i].project_source(x)
+            x = attend(self.a2a_layers[i], x, k, v, plans[2])
+        return x.view(r, a, t, h)
+
+    @staticmethod
+    def _agent_buckets(e: Edges, map_enc: MapEncoding, r: int, a: int, t: int, t_keys: int) -> list[list[Bucket]]:
+        """Packed temporal, map-agent and agent-agent neighbourhoods of the valid agent slots, over the
+        flat slot order (r, a, t): keys are rows of the flat temporal table [R*A*T', inner], of the
+        flat map table [b*S, inner] and of the flat slots themselves."""
+        dev, q = e.valid.device, r * a * t
+        rows, valid = torch.arange(q, device=dev), e.valid.reshape(-1)
+        span = e.t_src.shape[1]
+        t_idx = (torch.arange(r * a, device=dev).view(-1, 1, 1) * t_keys + e.t_src).reshape(q, span)
+        t_rel = e.t_rel.with_pos(e.t_rel.pos.reshape(q, span))
+        temporal = plan_buckets(rows, t_idx, e.t_mask.reshape(q, span), t_rel, valid)
+        b, s = e.m_idx.shape[0], map_enc.pose.shape[1]
+        m_idx = (e.m_idx + (torch.arange(b, device=dev) * s).view(b, 1, 1)).reshape(q, -1)
+        m_rel = e.m_rel.with_pos(e.m_rel.pos.reshape(q, -1))
+        to_map = plan_buckets(rows, m_idx, e.m_mask.reshape(q, -1), m_rel, valid)
+        # agent-agent queries are ordered (r, t, a); their rows and keys in the (r, a, t) order
+        rt = torch.arange(r * t, device=dev)
+        base = (rt // t) * (a * t) + rt % t  # [R*T] row of agent 0 at (r, t)
+        a_rows = (base.unsqueeze(1) + torch.arange(a, device=dev) * t).reshape(q)
+        a_idx = (base.view(-1, 1, 1) + e.a_idx * t).reshape(q, -1)
+        a_rel = e.a_rel.with_pos(e.a_rel.pos.reshape(q, -1))
+        agents = plan_buckets(a_rows, a_idx, e.a_mask.reshape(q, -1), a_rel, valid.index_select(0, a_rows))
+        return [temporal, to_map, agents]
 
     def _logits(self, x: Tensor, pose: Tensor, goal: Tensor, goal_valid: Tensor) -> Tensor:
         """x [R, A, T, h] -> logits [R, A, T, K]; the goal embedding (if enabled) is added first.

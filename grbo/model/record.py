@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from grbo.model.packed import RelTable
 from grbo.model.state import DecodeCache, Edges, TeacherContext
 
 
@@ -41,9 +42,9 @@ def expand_record(rec: StepRecord, g: int) -> StepRecord:
         return t.unsqueeze(1).expand(t.shape[0], g, *t.shape[1:]).reshape(t.shape[0], g * t.shape[1], *t.shape[2:])
 
     return StepRecord(x=rep(rec.x), group_size=rec.group_size * g, edges=Edges(
-        t_src=e.t_src, t_mask=rep(e.t_mask), t_rel=rep(e.t_rel), m_idx=per_scene(e.m_idx),
-        m_mask=per_scene(e.m_mask), m_rel=per_scene(e.m_rel), a_idx=rep(e.a_idx), a_mask=rep(e.a_mask),
-        a_rel=rep(e.a_rel)))
+        valid=rep(e.valid), t_src=e.t_src, t_mask=rep(e.t_mask), t_rel=e.t_rel.with_pos(rep(e.t_rel.pos)),
+        m_idx=per_scene(e.m_idx), m_mask=per_scene(e.m_mask), m_rel=e.m_rel.with_pos(per_scene(e.m_rel.pos)),
+        a_idx=rep(e.a_idx), a_mask=rep(e.a_mask), a_rel=e.a_rel.with_pos(rep(e.a_rel.pos))))
 
 
 def _pad_last(ts: list[Tensor], dim: int, fill: float | bool | int) -> list[Tensor]:
@@ -59,6 +60,14 @@ def _pad_last(ts: list[Tensor], dim: int, fill: float | bool | int) -> list[Tens
     return out
 
 
+def _join(rels: list[RelTable], pos: list[Tensor]) -> tuple[Tensor, list[Tensor]]:
+    """The rows of several RelTables in one table, and each one's positions ``pos`` shifted to it."""
+    offsets = [0]
+    for r in rels[:-1]:
+        offsets.append(offsets[-1] + r.rows.shape[0])
+    return torch.cat([r.rows for r in rels], 0), [p + o for p, o in zip(pos, offsets)]
+
+
 def context_from_record(cache: DecodeCache) -> TeacherContext:
     """The TeacherContext of the slots 0 .. cache.t - 1 decoded with recording on."""
     recs: list[StepRecord] | None = cache.record
@@ -71,16 +80,19 @@ def context_from_record(cache: DecodeCache) -> TeacherContext:
     n_rows, a = recs[0].x.shape[:2]
     m_idx = torch.stack(_pad_last([e.m_idx for e in es], -1, 0), 2)  # [b, G*A, T, n]
     m_mask = torch.stack(_pad_last([e.m_mask for e in es], -1, False), 2)
-    m_rel = torch.stack(_pad_last([e.m_rel for e in es], -2, 0.0), 2)  # [b, G*A, T, n, h]
+    m_rows, m_pos = _join([e.m_rel for e in es], _pad_last([e.m_rel.pos for e in es], -1, 0))
+    m_pos = torch.stack(m_pos, 2)  # [b, G*A, T, n]
     a_idx = torch.stack(_pad_last([e.a_idx for e in es], -1, 0), 1)  # [N, T, A, n]
     a_mask = torch.stack(_pad_last([e.a_mask for e in es], -1, False), 1)
-    a_rel = torch.stack(_pad_last([e.a_rel for e in es], -2, 0.0), 1)
+    a_rows, a_pos = _join([e.a_rel for e in es], _pad_last([e.a_rel.pos for e in es], -1, 0))
+    a_pos = torch.stack(a_pos, 1)
+    t_rows, t_pos = _join([e.t_rel for e in es], [e.t_rel.pos for e in es])
     edges = Edges(
-        t_src=torch.cat([e.t_src for e in es], 0), t_mask=torch.cat([e.t_mask for e in es], 2),
-        t_rel=torch.cat([e.t_rel for e in es], 2),
+        valid=torch.cat([e.valid for e in es], 2), t_src=torch.cat([e.t_src for e in es], 0),
+        t_mask=torch.cat([e.t_mask for e in es], 2), t_rel=RelTable(t_rows, torch.cat(t_pos, 2)),
         m_idx=m_idx.reshape(b, -1, m_idx.shape[-1]), m_mask=m_mask.reshape(b, -1, m_mask.shape[-1]),
-        m_rel=m_rel.reshape(b, -1, *m_rel.shape[-2:]),
+        m_rel=RelTable(m_rows, m_pos.reshape(b, -1, m_pos.shape[-1])),
         a_idx=a_idx.reshape(n_rows * t, a, -1), a_mask=a_mask.reshape(n_rows * t, a, -1),
-        a_rel=a_rel.reshape(n_rows * t, a, *a_rel.shape[-2:]))
+        a_rel=RelTable(a_rows, a_pos.reshape(n_rows * t, a, -1)))
     x = torch.cat([r.x for r in recs], 2)
     return TeacherContext(x=x, edges=edges, map_enc=cache.map_enc, group_size=cache.group_size)

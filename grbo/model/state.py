@@ -15,6 +15,7 @@ from torch import Tensor
 
 from grbo.model.embed import FourierTable
 from grbo.model.grid import GridIndex
+from grbo.model.packed import RelTable
 
 
 @dataclass
@@ -38,15 +39,16 @@ class Edges:
     """Neighbourhoods of one decoding pass and their normalised relative embeddings.
     R rows, A agents, T slots, b = R / group_size scenes; n neighbours per query."""
 
+    valid: Tensor  # [R, A, T] agent slots that are queries (the others' outputs are never read)
     t_src: Tensor  # [T, span] source slot of each temporal edge
     t_mask: Tensor  # [R, A, T, span]
-    t_rel: Tensor  # [R, A, T, span, h]
+    t_rel: RelTable  # pos [R, A, T, span]
     m_idx: Tensor  # [b, G*A*T, n] map segments of each agent slot
     m_mask: Tensor  # [b, G*A*T, n]
-    m_rel: Tensor  # [b, G*A*T, n, h]
+    m_rel: RelTable  # pos [b, G*A*T, n]
     a_idx: Tensor  # [R*T, A, n] agents at the same slot and row
     a_mask: Tensor  # [R*T, A, n]
-    a_rel: Tensor  # [R*T, A, n, h]
+    a_rel: RelTable  # pos [R*T, A, n]
 
 
 @dataclass

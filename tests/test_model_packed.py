@@ -1,0 +1,91 @@
+"""Packed attention (grbo.model.packed): valid queries only, grouped by neighbour extent, same values."""
+
+import pytest
+import torch
+from model_fixtures import shared_dir
+
+from grbo.model.attention import GatedAttention
+from grbo.model.packed import RelTable, attend, plan_buckets, real_edge_positions
+
+
+def _neighbourhood(q: int, n: int, m: int, seed: int, prefix: bool = True):
+    g = torch.Generator().manual_seed(seed)
+    counts = (torch.rand(q, generator=g) ** 3 * (n + 1)).long().clamp(max=n)  # skewed: most rows few edges
+    cols = torch.arange(n)
+    mask = cols < counts.unsqueeze(1) if prefix else torch.rand(q, n, generator=g) < 0.3
+    idx = torch.randint(0, m, (q, n), generator=g)
+    valid = torch.rand(q, generator=g) > 0.3
+    return idx, mask, valid, g
+
+
+def test_buckets_hold_every_valid_query_once_with_all_its_edges():
+    q, n = 3000, 64
+    idx, mask, valid, _ = _neighbourhood(q, n, 500, seed=0)
+    buckets = plan_buckets(torch.arange(q), idx, mask, None, valid)
+    rows = torch.cat([b.rows for b in buckets])
+    assert sorted(rows.tolist()) == torch.nonzero(valid).flatten().tolist()
+    assert 2 <= len(buckets) <= 4  # skewed counts: more than one group pays off
+    for b in buckets:
+        assert torch.equal(b.mask.sum(-1), mask[b.rows].sum(-1))  # no real edge cut off
+        assert torch.equal(b.idx, idx[b.rows, :b.idx.shape[1]])
+    columns = sum(b.mask.numel() for b in buckets)
+    assert columns < 0.5 * q * n, columns  # measured ~0.2 of the padded columns
+
+
+def test_non_prefix_masks_keep_their_last_real_column():
+    q, n = 400, 4
+    idx, mask, valid, _ = _neighbourhood(q, n, 50, seed=1, prefix=False)
+    for b in plan_buckets(torch.arange(q), idx, mask, None, valid, max_buckets=3):
+        assert torch.equal(b.mask.sum(-1), mask[b.rows].sum(-1))
+
+
+@pytest.mark.parametrize("with_rel", [True, False])
+def test_packed_attention_equals_the_padded_layer_on_valid_queries(with_rel):
+    torch.manual_seed(0)
+    h, heads, d, q, n, m = 32, 4, 8, 1200, 40, 300
+    layer = GatedAttention(h, heads, d, 0.1, bipartite=True, has_rel=with_rel).eval()
+    idx, mask, valid, g = _neighbourhood(q, n, m, seed=2)
+    x = torch.randn(q, h, generator=g)
+    k, v = torch.randn(m, heads * d, generator=g), torch.randn(m, heads * d, generator=g)
+    rel = None
+    if with_rel:
+        rows = torch.randn(int(mask.sum()) + 1, h, generator=g)
+        rel = RelTable(rows, real_edge_positions(mask))
+    with torch.no_grad():
+        dense = layer(x, k[idx], v[idx], None if rel is None else rel.dense(), mask)
+        packed = attend(layer, x, k, v, plan_buckets(torch.arange(q), idx, mask, rel, valid))
+    err = (packed[valid] - dense[valid]).abs().max()
+    assert err < 1e-5, err
+    assert torch.equal(packed[~valid], x[~valid])  # invalid queries keep their input
+
+
+def test_real_edge_positions_index_the_real_edges_in_order():
+    mask = torch.tensor([[True, False, True], [False, False, False], [False, True, True]])
+    assert real_edge_positions(mask).tolist() == [[0, 0, 1], [1, 1, 1], [1, 2, 3]]
+
+
+def test_packed_policy_matches_one_padded_group_on_a_real_scene(monkeypatch):
+    data = shared_dir() / "data" / "womd"
+    if not data.is_dir():
+        pytest.skip("../shared/data/womd not present")
+    import grbo.model.policy as policy_mod
+    from grbo.data.womd import read_scenarios
+    from grbo.model.config import ModelConfig
+    from grbo.tokens.vocab import MotionVocab
+
+    torch.manual_seed(0)
+    pol = policy_mod.SmartPolicy(ModelConfig.preset("nano"), MotionVocab.default()).eval()
+    inp = pol.prepare(next(iter(read_scenarios(sorted(data.glob("*.tfrecord"))[2]))))
+    with torch.no_grad():
+        packed = pol(inp)
+        real = policy_mod.plan_buckets
+
+        def padded(rows, idx, mask, rel, valid, **kw):  # every query, one group: the padded computation
+            return real(rows, idx, mask, rel, torch.ones_like(valid), max_buckets=1)
+
+        monkeypatch.setattr(policy_mod, "plan_buckets", padded)
+        ref = pol(inp)
+    ok = inp.valid
+    err = (packed[ok].softmax(-1) - ref[ok].softmax(-1)).abs().max()
+    assert err < 1e-5, err
+
