@@ -76,10 +76,17 @@ def gather_rows(values: Tensor, idx: Tensor) -> Tensor:
     with an index expanded over C)."""
     b, q, n = idx.shape
     n_keys, c = values.shape[1], values.shape[-1]
-    flat = idx.reshape(b, q * n)
-    if b > 1:
-        flat = flat + torch.arange(b, device=idx.device).unsqueeze(1) * n_keys
+    flat = flat_key_rows(idx, n_keys)
     return values.reshape(b * n_keys, c).index_select(0, flat.reshape(-1)).reshape(b, q, n, c)
+
+
+def flat_key_rows(idx: Tensor, n_keys: int) -> Tensor:
+    """Per-scene key indices idx [B, ...] (into each scene's ``n_keys`` keys) as rows of the
+    scenes' keys flattened to [B * n_keys, ...]; same shape as idx."""
+    if idx.shape[0] == 1:
+        return idx
+    offset = torch.arange(idx.shape[0], device=idx.device) * n_keys
+    return idx + offset.view(-1, *([1] * (idx.dim() - 1)))
 
 
 def edge_features(src: Tensor, dst: Tensor) -> Tensor:

@@ -30,6 +30,7 @@ from grbo.errors import ConfigError
 from grbo.model.attention import (
     GatedAttention,
     edge_features,
+    flat_key_rows,
     gather_rows,
     masked_fill_rows,
     radius_neighbors,
@@ -145,7 +146,7 @@ class SmartPolicy(nn.Module):
         feat = edge_features(src, pose.unsqueeze(2))
         rel = self._edge_embedding(self.map_rel_emb, feat, mask, self._edge_table("map"))
         b, s, h = x.shape
-        flat_idx = (idx + (torch.arange(b, device=idx.device) * s).view(b, 1, 1)).reshape(b * s, -1)
+        flat_idx = flat_key_rows(idx, s).reshape(b * s, -1)
         buckets = plan_buckets(torch.arange(b * s, device=idx.device), flat_idx, mask.reshape(b * s, -1),
                                rel.with_pos(rel.pos.reshape(b * s, -1)), valid)
         x = x.reshape(b * s, h)
@@ -181,7 +182,7 @@ class SmartPolicy(nn.Module):
         def temporal_kv(layer_i: int, xs: Tensor) -> tuple[Tensor, Tensor]:
             return self.t_layers[layer_i].project_source(xs)
 
-        x = self._layers(context.x, context.edges, temporal_kv, map_enc, context.group_size)
+        x = self._layers(context.x, context.edges, temporal_kv, map_enc)
         return self._logits(x, inp.pose, inp.goal.unsqueeze(2), inp.goal_valid.unsqueeze(2))
 
     def teacher_context(self, inp: PolicyInputs, map_enc: MapEncoding | None = None,
@@ -256,7 +257,7 @@ class SmartPolicy(nn.Module):
         edges = self._edges(pose_d, valid_d, t_edges, cache.map_enc, cache.group_size, cache.tables or {})
         if cache.record is not None:
             cache.record.append(StepRecord(x=x, edges=edges, group_size=cache.group_size))
-        x = self._layers(x, edges, temporal_kv, cache.map_enc, cache.group_size)
+        x = self._layers(x, edges, temporal_kv, cache.map_enc)
         cache.t = t + 1
         return self._logits(x, pose_d, cache.goal.unsqueeze(2), cache.goal_valid.unsqueeze(2)).squeeze(2)
 
@@ -362,9 +363,9 @@ class SmartPolicy(nn.Module):
                      a_idx=a_idx, a_mask=a_mask,
                      a_rel=self._edge_embedding(self.a2a_rel_emb, a_feat, a_mask, tables.get("a2a")))
 
-    def _layers(self, x: Tensor, e: Edges, temporal_kv: Any, map_enc: MapEncoding, group_size: int) -> Tensor:
+    def _layers(self, x: Tensor, e: Edges, temporal_kv: Any, map_enc: MapEncoding) -> Tensor:
         """All agent layers over the valid agent slots (``grbo.model.packed``). x [R, A, T, h]
-        (R = b * group_size rows, rows of one scene contiguous); ``temporal_kv(layer, x)`` gives the
+        (R = b * G rows, rows of one scene contiguous); ``temporal_kv(layer, x)`` gives the
         temporal key / value tables [R, A, T', inner] (T' slots that ``e.t_src`` indexes).
         -> [R, A, T, h] (invalid slots keep their input)."""
         r, a, t, h = x.shape
@@ -391,8 +392,8 @@ class SmartPolicy(nn.Module):
         t_idx = (torch.arange(r * a, device=dev).view(-1, 1, 1) * t_keys + e.t_src).reshape(q, span)
         t_rel = e.t_rel.with_pos(e.t_rel.pos.reshape(q, span))
         temporal = plan_buckets(rows, t_idx, e.t_mask.reshape(q, span), t_rel, valid)
-        b, s = e.m_idx.shape[0], map_enc.pose.shape[1]
-        m_idx = (e.m_idx + (torch.arange(b, device=dev) * s).view(b, 1, 1)).reshape(q, -1)
+        s = map_enc.pose.shape[1]
+        m_idx = flat_key_rows(e.m_idx, s).reshape(q, -1)
         m_rel = e.m_rel.with_pos(e.m_rel.pos.reshape(q, -1))
         to_map = plan_buckets(rows, m_idx, e.m_mask.reshape(q, -1), m_rel, valid)
         # agent-agent queries are ordered (r, t, a); their rows and keys in the (r, a, t) order
