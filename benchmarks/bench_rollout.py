@@ -144,7 +144,7 @@ def run_one(num_agents: int, rollouts: int, mode: str, threads: int, precision: 
 def run_real(threads: int, precision: str, limit: int = 0, table: int = 0) -> dict:
     """32 rollouts x 16 steps of every real scene (``../shared/data/womd``), as CAT-K's reference
     measurement: per-scene wall and CPU seconds, median over the scenes (``table``: the engine's
-    edge lookup tables, 0 = exact)."""
+    edge lookup tables, -1 = verified (default), 0 = exact)."""
     import statistics
 
     torch.set_num_threads(threads)
@@ -254,10 +254,11 @@ def main() -> None:
 
 
 def _real_scenes(result: dict, out: Path, threads: str, stem: str) -> None:
-    """CAT-K's own setting: every real scene, 32 rollouts x 16 steps, exact and with 1024-point edge
-    lookup tables, in fp32 and (where the CPU has native bfloat16) bf16, side by side."""
+    """CAT-K's own setting: every real scene, 32 rollouts x 16 steps, with the engine's default
+    verified edge tables (-1) and with exact edge embeddings (0), in fp32 and (where the CPU has
+    native bfloat16) bf16, side by side."""
     for prec in _precisions():
-        for table in (0, 1024):
+        for table in (-1, 0):
             r = _subprocess(["--real", "--threads", threads, "--precision", prec, "--table", str(table)])
             if r:
                 r["load_average_after"] = os.getloadavg()[0]
@@ -297,7 +298,8 @@ def _write(out: Path, result: dict, stem: str = "bench_rollout") -> None:
                      f"{r['agent_token_steps_per_s']} | {r['agent_token_steps_per_cpu_s']} | {speedup} | "
                      f"{r['peak_rss_mb']} | {r['load_average_after']:.1f} |")
     for r in result.get("real_scenes", []):
-        tables = f", edge tables {r['edge_table']}" if r.get("edge_table") else ""
+        t = r.get("edge_table", 0)
+        tables = ", verified edge tables" if t == -1 else f", edge tables {t}" if t else ", exact edge embeddings"
         lines += ["", f"Real scenes ({r['scenes']} WOMD scenes, 32 rollouts x 16 steps, {r['threads']} threads, "
                   f"{r['precision']}{tables}): median {r['median_wall_s']:.2f} s wall, "
                   f"{r['median_cpu_s']:.2f} s CPU per scene "

@@ -11,4 +11,8 @@ import os as _os
 # when grbo is imported before torch (the CLI does); set OMP_WAIT_POLICY yourself to override.
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from grbo.allocator import tune_malloc as _tune_malloc  # noqa: E402
+
+_tune_malloc()  # large tensors stay in the heap instead of being page-faulted in every step
+
 __version__ = "0.1.0"

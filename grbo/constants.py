@@ -98,3 +98,7 @@ class LinkKind(IntEnum):
 
 # Canonical boxes (length, width) used for motion tokens and matching, per token type.
 CANONICAL_BOX = {0: (4.8, 2.0), 1: (1.0, 1.0), 2: (2.0, 1.0)}
+
+# ModelConfig.edge_table_size / RolloutEngine(edge_table_size=...): read the relative edge
+# embeddings from lookup tables verified against the exact ones (0 = exact, N > 0 = N points)
+AUTO_TABLE = -1

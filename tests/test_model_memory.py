@@ -70,7 +70,7 @@ def test_embed_edges_recompute_matches_plain_over_several_chunks():
 def test_recompute_gives_the_same_loss_and_gradients_on_synthetic_scenes():
     vocab = tiny_vocab()
     inp = synthetic_inputs(vocab, num_scenes=2, num_agents=8, num_segments=300, seed=3)
-    on, off = _pair(small_config(), vocab)
+    on, off = _pair(small_config(edge_table_size=0), vocab)  # the exact per-edge MLPs
     _assert_same(on, off, inp)
 
 
@@ -90,12 +90,19 @@ def _saved_bytes(pol: SmartPolicy, inp) -> int:
 def test_recompute_cuts_the_memory_kept_for_backward():
     vocab = tiny_vocab()
     inp = synthetic_inputs(vocab, num_scenes=1, num_agents=8, num_segments=1500, seed=4, extent=60.0)
-    on, off = _pair(small_config(), vocab)
+    on, off = _pair(small_config(edge_table_size=0), vocab)  # the exact per-edge MLPs
     kept_on, kept_off = _saved_bytes(on, inp), _saved_bytes(off, inp)
     # measured: about 0.2 of the plain path on this map-heavy scene
     assert kept_on < 0.4 * kept_off, (kept_on, kept_off)
     with torch.no_grad():  # inference is unaffected
         assert torch.equal(on.eval()(inp), off.eval()(inp))
+    # the default verified edge tables keep no more: the tables, not their grid MLPs' intermediates
+    # (which were 0.6x the whole plain path here before tabulation was checkpointed)
+    torch.manual_seed(0)
+    tables = SmartPolicy(small_config(), vocab).train()
+    assert tables.cfg.edge_table_size == -1
+    kept_tables = _saved_bytes(tables, inp)
+    assert kept_tables < 1.05 * kept_on, (kept_tables, kept_on)
 
 
 def test_recompute_matches_on_a_real_scene():

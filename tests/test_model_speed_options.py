@@ -60,7 +60,7 @@ def test_lookup_table_approximates_the_embedding_and_is_exact_on_grid_points():
 def test_edge_table_option_changes_logits_only_slightly_and_keeps_cache_equal_to_forward():
     vocab = tiny_vocab()
     torch.manual_seed(0)
-    exact = SmartPolicy(small_config(), vocab).eval()
+    exact = SmartPolicy(small_config(edge_table_size=0), vocab).eval()
     approx = SmartPolicy(small_config(edge_table_size=2048), vocab).eval()
     approx.load_state_dict(exact.state_dict())
     inp = synthetic_inputs(vocab, num_scenes=1, num_agents=5)
@@ -76,7 +76,7 @@ def test_engine_edge_tables_are_a_parameter_sharing_view_with_near_exact_rollout
 
     vocab = tiny_vocab()
     torch.manual_seed(0)
-    policy = SmartPolicy(small_config(), vocab).eval()
+    policy = SmartPolicy(small_config(edge_table_size=0), vocab).eval()
     view = policy.with_edge_tables(1024)
     assert view.cfg.edge_table_size == 1024 and policy.cfg.edge_table_size == 0
     assert view.head[-1].weight is policy.head[-1].weight  # shared: an update shows through
@@ -121,3 +121,68 @@ def test_gather_rows_matches_indexing():
     values, idx = torch.randn(3, 9, 4), torch.randint(0, 9, (3, 5, 2))
     ref = torch.stack([values[b][idx[b]] for b in range(3)])
     assert torch.equal(gather_rows(values, idx), ref)
+
+
+def test_lookup_is_the_linear_interpolation_of_the_grid_values():
+    torch.manual_seed(0)
+    emb = FourierEmbedding(3, 16, 8)
+    table = emb.tabulate([0.0, -1.0, -2.0], [10.0, 1.0, 2.0], 33)
+    x = torch.rand(777, 3) * torch.tensor([12.0, 2.4, 4.0]) - torch.tensor([1.0, 1.2, 2.0])  # some outside
+    vals = table.vals.view(3, 33, 16)
+    ref = torch.zeros(777, 16)
+    for d in range(3):
+        u = ((x[:, d] - table.lo[d]) * table.scale[d]).clamp(0, 32)
+        i0 = u.floor().clamp(max=31).long()
+        f = (u - i0).unsqueeze(-1)
+        ref += vals[d, i0] * (1 - f) + vals[d, i0 + 1] * f
+    assert (table.lookup(x) - ref).abs().max() < 1e-5
+    out = table.lookup(x)
+    out.square().sum().backward()  # gradients reach the parameters through the grid values
+    assert emb.w2.grad is not None and emb.w2.grad.abs().sum() > 0
+
+
+def test_verified_tables_meet_their_tolerance_and_grow_with_the_frequencies():
+    from grbo.model.embed import init_weights
+
+    lo, hi = [0.0, -math.pi, -math.pi], [20.0, math.pi, math.pi]
+    x = torch.rand(20_000, 3) * torch.tensor([20.0, 2 * math.pi, 2 * math.pi]) - torch.tensor([0, math.pi, math.pi])
+    sizes = []
+    for scale in (1.0, 4.0):
+        torch.manual_seed(0)
+        emb = FourierEmbedding(3, 64, 16)
+        emb.apply(init_weights)  # the model's N(0, 0.02) frequencies, then 4x sharper
+        with torch.no_grad():
+            emb.freqs.weight.mul_(scale)
+            table = emb.verified_table(lo, hi, tol=1e-4)
+            assert table is not None and emb.table_error(table) <= 1e-4
+            sizes.append(table.size)
+            # the per-component sums (before the output MLP) stay within the tolerance's scale
+            exact = emb._components(x) - emb.b2.sum(0)
+            rms = table.vals.square().mean().sqrt()
+            assert (table.lookup(x) - exact).abs().max() <= 1e-4 * rms
+            assert emb.verified_table(lo, hi, tol=1e-4) is table  # cached: parameters unchanged
+            emb.w2.mul_(1.5)  # an in-place update invalidates the cache
+            assert emb.verified_table(lo, hi, tol=1e-4) is not table
+    assert 1024 <= sizes[0] < sizes[1] <= 1 << 17
+    with torch.no_grad():
+        emb.freqs.weight.normal_(0, 3.0)  # far too sharp for any table: exact evaluation
+        assert emb.verified_table(lo, hi, tol=1e-4, max_size=4096) is None
+
+
+def test_engine_default_reads_verified_tables_and_stays_next_to_exact():
+    from grbo.constants import AUTO_TABLE
+    from grbo.sim.rollout import RolloutEngine
+
+    vocab = tiny_vocab()
+    torch.manual_seed(0)
+    policy = SmartPolicy(small_config(edge_table_size=0), vocab).eval()
+    inp = synthetic_inputs(vocab, num_scenes=1, num_agents=6)
+    assert RolloutEngine().edge_table_size == AUTO_TABLE
+    with torch.no_grad():
+        auto, exact = policy.with_edge_tables(AUTO_TABLE)(inp), policy(inp)
+        runs = [RolloutEngine(edge_table_size=n).rollout(policy, None, "argmax", 2, inputs=inp,
+                                                         gen=torch.Generator().manual_seed(0))
+                for n in (0, AUTO_TABLE)]
+    assert 0 < (auto - exact).abs().max() < 1e-4 * exact.std()
+    assert torch.equal(runs[0].tokens, runs[1].tokens)
+    assert (runs[0].logp - runs[1].logp).abs().max() < 1e-4

@@ -115,6 +115,8 @@ def test_edge_tables_reach_the_candidate_rollouts():
 
     cfg = StudyConfig(edge_table_size=1024)
     assert planner_for(ConstantVelocityPolicy(grid_vocab()), "hybrid", cfg).source.engine.edge_table_size == 1024
-    assert planner_for(ConstantVelocityPolicy(grid_vocab()), "topk", StudyConfig()).source.engine.edge_table_size == 0
+    assert planner_for(ConstantVelocityPolicy(grid_vocab()), "topk", StudyConfig()).source.engine.edge_table_size == -1
+    exact = StudyConfig(edge_table_size=0)
+    assert planner_for(ConstantVelocityPolicy(grid_vocab()), "topk", exact).source.engine.edge_table_size == 0
     with pytest.raises(ConfigError, match="edge_table_size=1"):
         StudyConfig(edge_table_size=1)

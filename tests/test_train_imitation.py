@@ -72,11 +72,13 @@ LOSS_BOUND, ACC_BOUND = 2.0, 0.53
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("extra", [(), ("model.edge_table_size=1024",)], ids=["exact", "edge_tables"])
+@pytest.mark.parametrize("extra", [("model.edge_table_size=0",), (), ("model.edge_table_size=1024",)],
+                         ids=["exact", "verified_tables", "tables_1024"])
 def test_overfitting_four_synthetic_scenes(vocab_path, tmp_path, extra):
     # 4 scenes, one batch of 4 per step. Chance level is ln(128) = 4.85 nats; always predicting the
     # most frequent (stationary) token scores about 0.45 accuracy on these scenes. Training through
-    # the interpolated edge tables (the fast option) must learn as well as the exact embeddings.
+    # the edge tables (the default verified ones, and unchecked 1024-point ones) must learn as well
+    # as the exact per-edge embeddings.
     res = run_pretrain(make_cfg(vocab_path, tmp_path / "overfit", *OVERFIT, *extra))
     rows = read_log(tmp_path / "overfit")[0]
     loss = [float(r["train/loss"]) for r in rows]

@@ -7,6 +7,7 @@ import json
 import time
 from pathlib import Path
 
+from grbo.cli.options import add_edge_table
 from grbo.errors import GrboError
 
 
@@ -35,9 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                    help="rollout compute precision (bf16: faster on AMX CPUs and GPUs)")
-    p.add_argument("--edge-table", type=int, default=0, metavar="N",
-                   help="read the edge embeddings from lookup tables of N points (e.g. 1024: faster, token "
-                        "probabilities within ~3e-5 of exact); 0 = exact (default)")
+    add_edge_table(p, "rollouts")
     p.add_argument("--workers", type=int, default=1, help="processes over scenes (CPU; one thread each)")
     p.add_argument("--name", default=None, help="row name in the table (default: checkpoint stem)")
     p.set_defaults(func=run)

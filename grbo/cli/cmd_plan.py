@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from grbo.cli.options import add_edge_table
 from grbo.errors import ConfigError
 
 HELP = """Drive the SDC by replanning every 0.5 s (16 replanning steps, 8 s): draw candidate rollouts
@@ -54,9 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--others", choices=("policy", "log"), default="policy")
     p.add_argument("--crop", type=float, default=None, metavar="M",
                    help="simulate only agents that come within M metres of the logged SDC (CPU budget)")
-    p.add_argument("--edge-table", type=int, default=0, metavar="N",
-                   help="read the edge embeddings of the candidate rollouts from N-point lookup tables "
-                        "(faster; 1024 changes token probabilities by ~3e-5); 0 = exact")
+    add_edge_table(p, "candidate rollouts")
     p.add_argument("--seeds", type=_ints, default=(0, 1, 2), help="comma-separated seeds (default 0,1,2)")
     p.add_argument("--gif", type=int, default=2, metavar="N", help="side-by-side GIFs of the first N scenes")
     p.add_argument("--device", default="cpu")

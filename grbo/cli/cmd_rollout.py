@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from grbo.cli.options import add_edge_table
 from grbo.constants import CURRENT_INDEX, WOSAC_ROLLOUTS
 from grbo.errors import ConfigError
 from grbo.fsutil import atomic_write_bytes
@@ -51,9 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                    help="network compute precision (bf16: faster on AMX CPUs and GPUs)")
-    p.add_argument("--edge-table", type=int, default=0, metavar="N",
-                   help="read the edge embeddings from lookup tables of N points (e.g. 1024: faster, token "
-                        "probabilities within ~3e-5 of exact); 0 = exact (default)")
+    add_edge_table(p, "rollouts")
     p.add_argument("--limit", type=int, default=0, help="stop after N scenes (0: all)")
     p.set_defaults(func=run)
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from grbo.constants import WOSAC_ROLLOUTS
+from grbo.constants import AUTO_TABLE, WOSAC_ROLLOUTS
 from grbo.data.scenario import Scenario
 from grbo.fsutil import atomic_write_text
 
@@ -65,10 +65,11 @@ def scene_row(scenario_id: str, metrics: dict[str, Any], num_agents: int) -> dic
 def rollout_scenes(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = WOSAC_ROLLOUTS,
                    sampler: str = "top_k", sampler_kw: dict[str, Any] | None = None, seed: int = 0,
                    device: str | torch.device = "cpu",
-                   precision: str = "fp32", edge_table_size: int = 0
+                   precision: str = "fp32", edge_table_size: int = AUTO_TABLE
                    ) -> Iterator[tuple[Scenario, dict[str, np.ndarray]]]:
     """Yield (scene, WOSAC arrays) for every scene: ``rollouts`` joint rollouts in eval mode
-    (``precision``: the engine's "fp32" or "bf16"; ``edge_table_size``: its edge lookup tables)."""
+    (``precision``: the engine's "fp32" or "bf16"; ``edge_table_size``: its edge lookup tables,
+    ``RolloutEngine``)."""
     from grbo.sim.rollout import RolloutEngine
 
     engine = RolloutEngine(precision=precision, edge_table_size=edge_table_size)
@@ -85,7 +86,7 @@ def rollout_scenes(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = W
 def evaluate_policy(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = WOSAC_ROLLOUTS,
                     sampler: str = "top_k", sampler_kw: dict[str, Any] | None = None, seed: int = 0,
                     config: str = "2025", device: str | torch.device = "cpu", progress: bool = True,
-                    total: int | None = None, precision: str = "fp32", edge_table_size: int = 0
+                    total: int | None = None, precision: str = "fp32", edge_table_size: int = AUTO_TABLE
                     ) -> list[dict[str, Any]]:
     """Per-scene WOSAC metrics of a policy (one row per scene, see ``scene_row``)."""
     from tqdm import tqdm

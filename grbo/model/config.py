@@ -12,8 +12,10 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from grbo.constants import STEPS_PER_TOKEN
+from grbo.constants import AUTO_TABLE, STEPS_PER_TOKEN
 from grbo.errors import ConfigError
+
+__all__ = ["AUTO_TABLE", "PRESETS", "ModelConfig"]
 
 
 @dataclass(frozen=True)
@@ -38,11 +40,13 @@ class ModelConfig:
     hist_drop_prob: float = 0.1  # training only: drop an (agent, slot) from the temporal graph
     use_goal: bool = False  # add an embedding of the agent's goal before the output head
     map_shape_points: int = 11  # points per map segment shape (MapTokens.shape [.., 11, 2])
-    # Speed option, off (0) by default: > 0 replaces the per-edge evaluation of the radius-bounded
-    # relative Fourier embeddings (map-map, map-agent, agent-agent; not temporal) by linear
-    # interpolation in tables of this many points per input component (``FourierTable``). An
-    # approximation: see benchmarks/results/bench_model_speed.md for the speed and logit error.
-    edge_table_size: int = 0
+    # How the radius-bounded relative Fourier embeddings (map-map, map-agent, agent-agent; not
+    # temporal) are evaluated. AUTO_TABLE (-1, default): each component's MLP (a function of one
+    # scalar) is tabulated per pass and read by linear interpolation from the smallest table whose
+    # measured error is within ``embed.TABLE_TOLERANCE`` (the same function to ~1e-4 of its scale;
+    # gradients flow through the table; exact evaluation where no table is that accurate). 0: exact
+    # per-edge evaluation. N > 0: N-point tables, unchecked (an approximation).
+    edge_table_size: int = AUTO_TABLE
     # Training memory option, on by default: recompute the relative edge embeddings' MLPs in backward
     # instead of storing their intermediates (``grbo.model.recompute``); exact, no effect without grad.
     recompute_edges: bool = True
@@ -60,7 +64,7 @@ class ModelConfig:
             "a2a_max_neighbors": self.a2a_max_neighbors >= 1,
             "dropout": 0.0 <= self.dropout < 1.0, "hist_drop_prob": 0.0 <= self.hist_drop_prob < 1.0,
             "map_shape_points": self.map_shape_points >= 2,
-            "edge_table_size": self.edge_table_size == 0 or self.edge_table_size >= 2,
+            "edge_table_size": self.edge_table_size in (0, AUTO_TABLE) or self.edge_table_size >= 2,
         }
         for name, ok in checks.items():
             if not ok:

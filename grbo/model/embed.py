@@ -8,9 +8,15 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 _ROW_CHUNK = 4096  # rows per chunk of the Fourier features (measured best on CPU, 2k-8k)
 MLP_EMBED_WIDTH = 128  # first hidden width of MLPEmbedding, fixed even when h = 64 (as in CAT-K)
+# verified edge tables (``FourierEmbedding.verified_table``): largest midpoint interpolation error
+# summed over components / RMS of the values. 1e-4 keeps a nano's logits within ~1e-5 of their
+# spread of the exact ones (float32 rounding alone: ~3e-6), see docs/model.md
+TABLE_TOLERANCE = 1e-4
+MIN_TABLE_SIZE, MAX_TABLE_SIZE = 1024, 1 << 17
 
 
 class MLPEmbedding(nn.Sequential):
@@ -113,12 +119,66 @@ class FourierEmbedding(nn.Module):
         parameters through the table."""
         if len(lo) != self.input_dim or len(hi) != self.input_dim or size < 2:
             raise ValueError(f"tabulate: need {self.input_dim} ranges and size >= 2, got {lo}, {hi}, {size}")
-        w = self.w1
-        lo_t = torch.tensor(lo, dtype=torch.float32, device=w.device)  # float32 grid whatever w's dtype
-        hi_t = torch.tensor(hi, dtype=torch.float32, device=w.device)
-        grid = lo_t + (hi_t - lo_t) * torch.linspace(0, 1, size, device=w.device).unsqueeze(1)  # [size, D]
-        vals = torch.stack([self._hidden(grid[:, d:d + 1], d) @ self.w2[d] for d in range(self.input_dim)])
+        lo_t, hi_t = self._range(lo, hi)
+        if torch.is_grad_enabled() and self.w1.requires_grad:
+            # keep only the table for backward, not the grid MLPs' intermediates (12 [D, size, h]
+            # tensors: more than the table's edges would save at 16k points)
+            vals = checkpoint(self._grid_values, lo_t, hi_t, size, 0.0, use_reentrant=False)
+        else:
+            vals = self._grid_values(lo_t, hi_t, size, 0.0)
         return FourierTable(vals, lo_t, hi_t)
+
+    def verified_table(self, lo: list[float], hi: list[float], tol: float = TABLE_TOLERANCE,
+                       max_size: int = MAX_TABLE_SIZE) -> FourierTable | None:
+        """A power-of-two table whose interpolation error (``table_error``) is at most ``tol``, or
+        None when even ``max_size`` points are off by more (then evaluate exactly). The first try
+        has ``MIN_TABLE_SIZE`` points, or the size that the previous call settled on (parameters
+        change little between calls); a failed try's error sets the next size (the error falls like
+        1 / size: the ReLU kinks dominate). In bfloat16 (``SmartPolicy.cast``) the bar is that of its
+        own rounding (16 eps). Without autograd the table is cached until a parameter changes (same
+        tensors, same versions)."""
+        if self.w1.dtype != torch.float32:  # a low-precision copy: its own rounding sets the bar
+            tol = max(tol, 16 * torch.finfo(self.w1.dtype).eps)
+        cacheable = not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
+        key = (tuple(lo), tuple(hi), tol, max_size, tuple((p.data_ptr(), p._version) for p in self.parameters()))
+        cached = self.__dict__.get("_verified")
+        if cacheable and cached is not None and cached[0] == key:
+            return cached[1]
+        size, table = min(max_size, self.__dict__.get("_verified_size", MIN_TABLE_SIZE)), None
+        while True:
+            cand = self.tabulate(lo, hi, size)
+            err = self.table_error(cand)
+            if err <= tol:
+                table = cand
+                break
+            if size >= max_size:
+                break
+            size = min(max_size, max(2 * size, 1 << math.ceil(math.log2(size * err / tol))))
+        self.__dict__["_verified_size"] = size  # next call (e.g. after an update) starts here
+        if cacheable:
+            self.__dict__["_verified"] = (key, table)
+        return table
+
+    def table_error(self, table: FourierTable) -> float:
+        """Interpolation error of ``table``: sum over components of the largest deviation at the
+        cell midpoints (where linear interpolation errs most), relative to the RMS of its values."""
+        d, s, lo, hi = self.input_dim, table.size, table.lo, table.hi
+        with torch.no_grad():
+            vals = table.vals.view(d, s, -1).float()
+            mid = self._grid_values(lo, hi, s, 0.5)[:, :-1].float()  # [D, S - 1, h]
+            err = (mid - 0.5 * (vals[:, :-1] + vals[:, 1:])).abs().amax(dim=(1, 2)).sum()
+            return float(err / vals.square().mean().sqrt().clamp(min=1e-30))
+
+    def _range(self, lo: list[float], hi: list[float]) -> tuple[Tensor, Tensor]:
+        dev = self.w1.device  # float32 grid whatever the weights' dtype
+        return (torch.tensor(lo, dtype=torch.float32, device=dev), torch.tensor(hi, dtype=torch.float32, device=dev))
+
+    def _grid_values(self, lo: Tensor, hi: Tensor, size: int, shift: float) -> Tensor:
+        """Component MLP outputs (without bias) at lo + (hi - lo) (i + shift) / (size - 1), i < size:
+        -> [D, size, h]."""
+        steps = (torch.arange(size, device=lo.device, dtype=torch.float32) + shift) / (size - 1)
+        grid = lo + (hi - lo) * steps.unsqueeze(1)  # [size, D]
+        return torch.stack([self._hidden(grid[:, d:d + 1], d) @ self.w2[d] for d in range(self.input_dim)])
 
 
 class FourierTable:
@@ -127,21 +187,22 @@ class FourierTable:
 
     def __init__(self, vals: Tensor, lo: Tensor, hi: Tensor) -> None:
         d, s, h = vals.shape
-        self.size, self.lo, self.scale = s, lo, (s - 1) / (hi - lo)
-        # row i of a component holds [v_i, v_(i+1)]: one row gather per input component
-        pairs = torch.cat([vals, torch.cat([vals[:, 1:], vals[:, -1:]], 1)], -1)  # [D, S, 2h]
-        self.pairs = pairs.reshape(d * s, 2 * h)
+        self.size, self.lo, self.hi, self.scale = s, lo, hi, (s - 1) / (hi - lo)
+        self.vals = vals.reshape(d * s, h)  # component c's grid point i is row c * S + i
         self.offset = torch.arange(d, device=vals.device) * s
 
     def lookup(self, x: Tensor) -> Tensor:
-        """x [E, D] -> sum over components of the interpolated values [E, h]."""
-        u = ((x - self.lo) * self.scale).clamp(0, self.size - 1)
+        """x [E, D] -> sum over components of the interpolated values [E, h].
+
+        One fused ``embedding_bag``: each row sums its 2 D grid rows (the two ends of its cell per
+        component) weighted (1 - frac, frac), without materialising the [E, D, h] values."""
+        u = ((x.float() - self.lo) * self.scale).clamp(0, self.size - 1)
         i0 = u.floor().clamp(max=self.size - 2)
-        frac = (u - i0).unsqueeze(-1)  # [E, D, 1]
-        rows = self.pairs.index_select(0, (i0.long() + self.offset).reshape(-1))
-        v = rows.reshape(*x.shape, -1)  # [E, D, 2h]
-        h = v.shape[-1] // 2
-        return torch.lerp(v[..., :h], v[..., h:], frac.to(v.dtype)).sum(1)
+        frac = u - i0
+        rows = i0.long() + self.offset  # [E, D]
+        idx = torch.stack([rows, rows + 1], -1).reshape(x.shape[0], -1)  # [E, 2D]
+        w = torch.stack([1 - frac, frac], -1).reshape(x.shape[0], -1).to(self.vals.dtype)
+        return F.embedding_bag(idx, self.vals, per_sample_weights=w, mode="sum")
 
 
 def init_weights(module: nn.Module) -> None:

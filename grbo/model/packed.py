@@ -80,13 +80,15 @@ def plan_buckets(rows: Tensor, idx: Tensor, mask: Tensor, rel: RelTable | None, 
     extent, order = torch.sort(extent, stable=True)
     keep = keep[order]
     cuts, widths = _best_cuts(extent, max_buckets, overhead)
-    out = []
-    for lo, hi, nb in zip(cuts[:-1], cuts[1:], widths):
-        sel = keep[lo:hi]
-        out.append(Bucket(rows=rows.index_select(0, sel), idx=idx[:, :nb].index_select(0, sel),
-                          mask=mask[:, :nb].index_select(0, sel),
-                          rel=None if rel is None else rel.with_pos(rel.pos[:, :nb].index_select(0, sel)).dense()))
-    return out
+    sels = [keep[lo:hi] for lo, hi in zip(cuts[:-1], cuts[1:])]
+    rels: list[Tensor | None] = [None] * len(sels)
+    if rel is not None:  # one gather for all groups: its backward zero-fills the edge rows once, not per group
+        pos = torch.cat([rel.pos[:, :nb].index_select(0, sel).reshape(-1) for sel, nb in zip(sels, widths)])
+        dense = rel.rows.index_select(0, pos)
+        parts = dense.split([int(sel.numel()) * nb for sel, nb in zip(sels, widths)])
+        rels = [part.view(int(sel.numel()), nb, -1) for part, sel, nb in zip(parts, sels, widths)]
+    return [Bucket(rows=rows.index_select(0, sel), idx=idx[:, :nb].index_select(0, sel),
+                   mask=mask[:, :nb].index_select(0, sel), rel=r) for sel, nb, r in zip(sels, widths, rels)]
 
 
 def _best_cuts(extent: Tensor, max_buckets: int, overhead: int) -> tuple[list[int], list[int]]:

@@ -36,7 +36,7 @@ from grbo.model.attention import (
     radius_neighbors,
     relative_pose_features,
 )
-from grbo.model.config import ModelConfig
+from grbo.model.config import AUTO_TABLE, ModelConfig
 from grbo.model.embed import FourierEmbedding, FourierTable, MLPEmbedding, MLPLayer, init_weights
 from grbo.model.grid import maybe_grid, search_neighbors
 from grbo.model.inputs import PolicyInputs
@@ -105,9 +105,9 @@ class SmartPolicy(nn.Module):
 
     def with_edge_tables(self, size: int) -> SmartPolicy:
         """This policy reading its radius-bounded edge embeddings from lookup tables of ``size`` points
-        (``ModelConfig.edge_table_size``; 0 = exact evaluation): a view that shares every parameter
-        (updates show through), for fast inference. On a trained nano, 1024 points change the
-        teacher-forced token probabilities by at most ~3e-5 (docs/model.md)."""
+        (``ModelConfig.edge_table_size``; 0 = exact evaluation, AUTO_TABLE = verified tables): a view
+        that shares every parameter (updates show through), for fast inference. On a trained nano,
+        1024 points change the teacher-forced token probabilities by at most ~3e-5 (docs/model.md)."""
         if size == self.cfg.edge_table_size:
             return self
         out = copy.copy(self)  # shallow: same submodules and parameters
@@ -311,13 +311,17 @@ class SmartPolicy(nn.Module):
 
     def _edge_table(self, name: str) -> FourierTable | None:
         """Lookup table of a radius-bounded edge embedding ("map", "pl2a", "a2a") over its input
-        ranges (distance [0, radius] m, angles [-pi, pi]), or None when cfg.edge_table_size is 0."""
+        ranges (distance [0, radius] m, angles [-pi, pi]), or None for exact evaluation
+        (cfg.edge_table_size 0, or AUTO_TABLE when no table is accurate enough)."""
         c = self.cfg
-        if c.edge_table_size <= 0:
+        if c.edge_table_size == 0:
             return None
         emb, radius = {"map": (self.map_rel_emb, c.pl2pl_radius), "pl2a": (self.pl2a_rel_emb, c.pl2a_radius),
                        "a2a": (self.a2a_rel_emb, c.a2a_radius)}[name]
-        return emb.tabulate([0.0, -math.pi, -math.pi], [radius, math.pi, math.pi], c.edge_table_size)
+        lo, hi = [0.0, -math.pi, -math.pi], [radius, math.pi, math.pi]
+        if c.edge_table_size == AUTO_TABLE:
+            return emb.verified_table(lo, hi)
+        return emb.tabulate(lo, hi, c.edge_table_size)
 
     def _edge_embedding(self, emb: FourierEmbedding, feat: Tensor, mask: Tensor,
                         table: FourierTable | None = None) -> RelTable:

@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from grbo.constants import AUTO_TABLE
 from grbo.data.scenario import Scenario
 from grbo.errors import ConfigError
 from grbo.fsutil import atomic_write_json, atomic_write_text
@@ -48,7 +49,7 @@ class StudyConfig:
     num_replans: int = 16
     temperature: float = 1.0
     crop_radius: float | None = None  # keep only agents that come this close (m) to the logged SDC
-    edge_table_size: int = 0  # > 0: candidate rollouts read edge embeddings from lookup tables (faster, approx.)
+    edge_table_size: int = AUTO_TABLE  # candidate rollouts' edge embeddings (RolloutEngine): auto, 0 exact, N
     gif_scenes: int = 2  # scenes with a side-by-side GIF of the first two strategies
     gif_stride: int = 2  # draw every n-th 10 Hz step
 
@@ -57,8 +58,9 @@ class StudyConfig:
             parse_strategy(s)
         if not self.seeds:
             raise ConfigError("StudyConfig.seeds: need at least one seed")
-        if self.edge_table_size < 0 or self.edge_table_size == 1:
-            raise ConfigError(f"StudyConfig.edge_table_size={self.edge_table_size}: 0 (exact) or >= 2 points")
+        if self.edge_table_size not in (0, AUTO_TABLE) and self.edge_table_size < 2:
+            raise ConfigError(f"StudyConfig.edge_table_size={self.edge_table_size}: {AUTO_TABLE} (auto), 0 (exact) "
+                              "or >= 2 points")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

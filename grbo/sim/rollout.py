@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from grbo.constants import (
+    AUTO_TABLE,
     CANONICAL_BOX,
     NUM_FUTURE_TOKENS,
     NUM_HISTORY_SLOTS,
@@ -72,22 +73,24 @@ class RolloutEngine:
     precision: "fp32" (default) or "bf16": the network computes in bfloat16 on a cast copy of the
     policy (``SmartPolicy.cast``; geometry and the returned log-probs stay float32), 1.5-2x faster
     on CPUs with AMX and on GPUs; the logits differ from fp32 by ~1e-2 (a different sample path).
-    edge_table_size: > 0 reads the policy's map-map, map-agent and agent-agent edge embeddings from
-    lookup tables of that many points (``SmartPolicy.with_edge_tables``; an approximation, 1024
-    points: token probabilities within ~3e-5 of exact on a trained nano); 0 (default) = exact.
+    edge_table_size: how the policy's map-map, map-agent and agent-agent edge embeddings are read
+    (``SmartPolicy.with_edge_tables``): AUTO_TABLE (-1, default) from lookup tables verified against
+    the exact embedding (logits within ~1e-5 of their spread; exact evaluation where no table is that
+    close; differentiable, as in training); 0 = exact; N > 0 = N-point tables, unchecked (1024 points:
+    token probabilities within ~3e-5 of exact on a trained nano).
     """
 
     def __init__(self, *, with_grad: bool = False, keep_logits: bool = False,
                  num_steps: int = NUM_FUTURE_TOKENS, precision: str = "fp32", record_context: bool = False,
-                 edge_table_size: int = 0) -> None:
+                 edge_table_size: int = AUTO_TABLE) -> None:
         if not 1 <= num_steps <= NUM_FUTURE_TOKENS:
             raise ValueError(f"num_steps={num_steps}: must be in 1..{NUM_FUTURE_TOKENS}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision={precision!r}: choose one of {sorted(PRECISIONS)}")
         if with_grad and precision != "fp32":
             raise ValueError("with_grad rollouts run in fp32 (the policy's own parameters)")
-        if edge_table_size < 0 or edge_table_size == 1:
-            raise ValueError(f"edge_table_size={edge_table_size}: 0 (exact) or >= 2 points")
+        if edge_table_size not in (0, AUTO_TABLE) and edge_table_size < 2:
+            raise ValueError(f"edge_table_size={edge_table_size}: {AUTO_TABLE} (auto), 0 (exact) or >= 2 points")
         self.edge_table_size = edge_table_size
         self.with_grad, self.keep_logits, self.num_steps = with_grad, keep_logits, num_steps
         self.precision = precision
@@ -136,21 +139,22 @@ class RolloutEngine:
                        agents=rows if context is not None else None)
 
     def _in_precision(self, policy: Any, map_enc: Any) -> tuple[Any, Any]:
-        """The policy (and a cached map encoding) in the engine's precision; the cast copy is kept
-        while the source policy's parameters are unchanged (same tensors, same versions)."""
+        """The policy (and a cached map encoding) in the engine's precision, reading its edge
+        embeddings as ``edge_table_size`` says; the cast copy is kept while the source policy's
+        parameters are unchanged (same tensors, same versions)."""
         dtype = PRECISIONS[self.precision]
+        if dtype != torch.float32 and hasattr(policy, "cast"):
+            params = list(policy.parameters())
+            key = (id(policy), tuple(p.data_ptr() for p in params[:4]), sum(p._version for p in params))
+            if self._cast is None or self._cast[0] != key:
+                warn_if_slow_bf16(params[0].device, "rollouts")
+                self._cast = (key, policy.cast(dtype).train(policy.training))
+            policy = self._cast[1]
+            if map_enc is not None and map_enc.feat.dtype != dtype:
+                map_enc = map_enc.to_dtype(dtype)
         if self.edge_table_size and hasattr(policy, "with_edge_tables"):
             policy = policy.with_edge_tables(self.edge_table_size)
-        if dtype == torch.float32 or not hasattr(policy, "cast"):
-            return policy, map_enc
-        params = list(policy.parameters())
-        key = (id(policy), tuple(p.data_ptr() for p in params[:4]), sum(p._version for p in params))
-        if self._cast is None or self._cast[0] != key:
-            warn_if_slow_bf16(params[0].device, "rollouts")
-            self._cast = (key, policy.cast(dtype).train(policy.training))
-        if map_enc is not None and map_enc.feat.dtype != dtype:
-            map_enc = map_enc.to_dtype(dtype)
-        return self._cast[1], map_enc
+        return policy, map_enc
 
     def _targets(self, inp: Any, g: int, target: Tensor | str | None,
                  valid: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
