@@ -184,5 +184,15 @@ def test_engine_default_reads_verified_tables_and_stays_next_to_exact():
                                                          gen=torch.Generator().manual_seed(0))
                 for n in (0, AUTO_TABLE)]
     assert 0 < (auto - exact).abs().max() < 1e-4 * exact.std()
+    # the engine's setting wins over the policy's own AUTO default: 0 is exact evaluation
+    auto_policy = SmartPolicy(small_config(), vocab).eval()
+    auto_policy.load_state_dict(policy.state_dict())
+    with torch.no_grad():
+        ro = [RolloutEngine(edge_table_size=n, keep_logits=True).rollout(
+            pol, None, "argmax", 1, inputs=inp, gen=torch.Generator().manual_seed(0))
+            for n, pol in ((0, auto_policy), (0, policy), (AUTO_TABLE, auto_policy))]
+    assert torch.equal(ro[0].logits, ro[1].logits) and not torch.equal(ro[0].logits, ro[2].logits)
+    trained_1024 = SmartPolicy(small_config(edge_table_size=1024), vocab).eval()
+    assert RolloutEngine()._in_precision(trained_1024, None)[0] is trained_1024  # keeps its own tables
     assert torch.equal(runs[0].tokens, runs[1].tokens)
     assert (runs[0].logp - runs[1].logp).abs().max() < 1e-4

@@ -76,8 +76,9 @@ class RolloutEngine:
     edge_table_size: how the policy's map-map, map-agent and agent-agent edge embeddings are read
     (``SmartPolicy.with_edge_tables``): AUTO_TABLE (-1, default) from lookup tables verified against
     the exact embedding (logits within ~1e-5 of their spread; exact evaluation where no table is that
-    close; differentiable, as in training); 0 = exact; N > 0 = N-point tables, unchecked (1024 points:
-    token probabilities within ~3e-5 of exact on a trained nano).
+    close; differentiable, as in training; a policy trained through fixed N-point tables keeps them);
+    0 = exact; N > 0 = N-point tables, unchecked (1024 points: token probabilities within ~3e-5 of
+    exact on a trained nano).
     """
 
     def __init__(self, *, with_grad: bool = False, keep_logits: bool = False,
@@ -152,8 +153,11 @@ class RolloutEngine:
             policy = self._cast[1]
             if map_enc is not None and map_enc.feat.dtype != dtype:
                 map_enc = map_enc.to_dtype(dtype)
-        if self.edge_table_size and hasattr(policy, "with_edge_tables"):
-            policy = policy.with_edge_tables(self.edge_table_size)
+        if hasattr(policy, "with_edge_tables"):
+            size = self.edge_table_size
+            if size == AUTO_TABLE and policy.cfg.edge_table_size > 0:
+                size = policy.cfg.edge_table_size  # trained through fixed tables: they are its embedding
+            policy = policy.with_edge_tables(size)
         return policy, map_enc
 
     def _targets(self, inp: Any, g: int, target: Tensor | str | None,

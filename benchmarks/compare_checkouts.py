@@ -1,6 +1,6 @@
 """Two checkouts side by side on this machine: real-scene rollouts and pre-training steps.
 
-    .venv/bin/python benchmarks/bench_compare.py --base ../grbo-old --out benchmarks/results/compare \
+    .venv/bin/python benchmarks/compare_checkouts.py --base ../grbo-old --out benchmarks/results/compare \
         [--rollout-tables -1,0] [--train-tables -1,0] [--rounds 2] [--threads 2]
 
 ``--base`` is another checkout of grbo (e.g. ``git worktree add ../grbo-old <rev>``); this tree is
@@ -24,6 +24,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -138,9 +139,9 @@ def main() -> None:
         raise SystemExit(f"--base {args.base!r}: not a grbo checkout (no grbo/__init__.py there)")
     if not SHARED.is_dir():
         raise SystemExit(f"needs the real scenes in {SHARED}")
-    out = Path(args.out)
+    out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    vocab = out / "vocab_real_2048.npz"
+    vocab = Path(tempfile.gettempdir()) / "grbo_compare_vocab_real_2048.npz"  # from the real scenes: not a result
     if not vocab.is_file():
         from grbo.data.womd import read_scenarios
         from grbo.tokens.build import BuildConfig, build_vocab
