@@ -13,7 +13,6 @@ Set ``GRBO_MALLOC_TUNE=0`` to keep glibc's defaults.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import os
 import sys
 
@@ -27,8 +26,7 @@ def tune_malloc(threshold: int = THRESHOLD_BYTES) -> bool:
     if os.environ.get("GRBO_MALLOC_TUNE", "1") == "0" or not sys.platform.startswith("linux"):
         return False
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL("libc.so.6").mallopt  # glibc's soname (find_library would spawn ldconfig)
     except (OSError, AttributeError):  # not glibc (e.g. musl has no mallopt)
         return False
     value = ctypes.c_int(min(threshold, 2**31 - 1))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import ctypes.util
 import sys
 
 import pytest
@@ -15,8 +14,11 @@ from grbo.cli.options import edge_table_size
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc only")
 def test_tune_malloc_applies_on_glibc_and_can_be_switched_off(monkeypatch):
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-    if not hasattr(libc, "mallopt"):
+    try:
+        has_mallopt = hasattr(ctypes.CDLL("libc.so.6"), "mallopt")
+    except OSError:
+        has_mallopt = False
+    if not has_mallopt:
         pytest.skip("not glibc")
     assert tune_malloc() is True
     monkeypatch.setenv("GRBO_MALLOC_TUNE", "0")
