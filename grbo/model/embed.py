@@ -129,14 +129,17 @@ class FourierEmbedding(nn.Module):
         return FourierTable(vals, lo_t, hi_t)
 
     def verified_table(self, lo: list[float], hi: list[float], tol: float = TABLE_TOLERANCE,
-                       max_size: int = MAX_TABLE_SIZE) -> FourierTable | None:
+                       max_size: int = MAX_TABLE_SIZE, rows: int | None = None) -> FourierTable | None:
         """A power-of-two table whose interpolation error (``table_error``) is at most ``tol``, or
         None when even ``max_size`` points are off by more (then evaluate exactly). The first try
         has ``MIN_TABLE_SIZE`` points, or the size that the previous call settled on (parameters
         change little between calls); a failed try's error sets the next size (the error falls like
         1 / size: the ReLU kinks dominate). In bfloat16 (``SmartPolicy.cast``) the bar is that of its
         own rounding (16 eps). Without autograd the table is cached until a parameter changes (same
-        tensors, same versions)."""
+        tensors, same versions). ``rows``: how many edges it would serve; under autograd (no cache) a
+        table that would cost more to build and check than those edges' exact evaluation (fewer than
+        2 rows per grid point) is not built (None). Once no table of ``max_size`` points was accurate
+        enough, later calls go straight to exact evaluation."""
         if self.w1.dtype != torch.float32:  # a low-precision copy: its own rounding sets the bar
             tol = max(tol, 16 * torch.finfo(self.w1.dtype).eps)
         cacheable = not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
@@ -145,6 +148,8 @@ class FourierEmbedding(nn.Module):
         if cacheable and cached is not None and cached[0] == key:
             return cached[1]
         size, table = min(max_size, self.__dict__.get("_verified_size", MIN_TABLE_SIZE)), None
+        if self.__dict__.get("_verified_failed") or (not cacheable and rows is not None and rows < 2 * size):
+            return None
         while True:
             cand = self.tabulate(lo, hi, size)
             err = self.table_error(cand)
@@ -155,6 +160,7 @@ class FourierEmbedding(nn.Module):
                 break
             size = min(max_size, max(2 * size, 1 << math.ceil(math.log2(size * err / tol))))
         self.__dict__["_verified_size"] = size  # next call (e.g. after an update) starts here
+        self.__dict__["_verified_failed"] = table is None
         if cacheable:
             self.__dict__["_verified"] = (key, table)
         return table
@@ -179,6 +185,17 @@ class FourierEmbedding(nn.Module):
         steps = (torch.arange(size, device=lo.device, dtype=torch.float32) + shift) / (size - 1)
         grid = lo + (hi - lo) * steps.unsqueeze(1)  # [size, D]
         return torch.stack([self._hidden(grid[:, d:d + 1], d) @ self.w2[d] for d in range(self.input_dim)])
+
+
+class VerifiedTable:
+    """A ``FourierEmbedding.verified_table`` over [lo, hi], built when the number of edges it would
+    serve is known (``resolve``): small batches evaluate exactly instead."""
+
+    def __init__(self, emb: FourierEmbedding, lo: list[float], hi: list[float]) -> None:
+        self.emb, self.lo, self.hi = emb, lo, hi
+
+    def resolve(self, rows: int) -> FourierTable | None:
+        return self.emb.verified_table(self.lo, self.hi, rows=rows)
 
 
 class FourierTable:

@@ -37,7 +37,7 @@ from grbo.model.attention import (
     relative_pose_features,
 )
 from grbo.model.config import AUTO_TABLE, ModelConfig
-from grbo.model.embed import FourierEmbedding, FourierTable, MLPEmbedding, MLPLayer, init_weights
+from grbo.model.embed import FourierEmbedding, FourierTable, MLPEmbedding, MLPLayer, VerifiedTable, init_weights
 from grbo.model.grid import maybe_grid, search_neighbors
 from grbo.model.inputs import PolicyInputs
 from grbo.model.packed import Bucket, RelTable, attend, plan_buckets, real_edge_positions
@@ -309,7 +309,7 @@ class SmartPolicy(nn.Module):
         gap = (-offs).to(feat.dtype).expand(feat.shape[:-1]).unsqueeze(-1)
         return src, mask, torch.cat([feat, gap], -1)
 
-    def _edge_table(self, name: str) -> FourierTable | None:
+    def _edge_table(self, name: str) -> FourierTable | VerifiedTable | None:
         """Lookup table of a radius-bounded edge embedding ("map", "pl2a", "a2a") over its input
         ranges (distance [0, radius] m, angles [-pi, pi]), or None for exact evaluation
         (cfg.edge_table_size 0, or AUTO_TABLE when no table is accurate enough)."""
@@ -320,11 +320,11 @@ class SmartPolicy(nn.Module):
                        "a2a": (self.a2a_rel_emb, c.a2a_radius)}[name]
         lo, hi = [0.0, -math.pi, -math.pi], [radius, math.pi, math.pi]
         if c.edge_table_size == AUTO_TABLE:
-            return emb.verified_table(lo, hi)
+            return VerifiedTable(emb, lo, hi)
         return emb.tabulate(lo, hi, c.edge_table_size)
 
     def _edge_embedding(self, emb: FourierEmbedding, feat: Tensor, mask: Tensor,
-                        table: FourierTable | None = None) -> RelTable:
+                        table: FourierTable | VerifiedTable | None = None) -> RelTable:
         """Normalised relative embedding of the real edges: feat [..., n, D], mask [..., n] -> a
         RelTable (pos [..., n]); padding columns are not embedded. With ``cfg.recompute_edges``
         training recomputes the embedding MLPs in backward (``recompute.embed_edges``: same values,
@@ -334,11 +334,13 @@ class SmartPolicy(nn.Module):
         real = feat[mask]  # [E, D]
         if real.shape[0] == 0:
             real = feat.new_zeros(1, feat.shape[-1])
+        if isinstance(table, VerifiedTable):
+            table = table.resolve(real.shape[0])
         rows = embed_edges(emb, real, table, recompute=self.cfg.recompute_edges)
         return RelTable(rows, real_edge_positions(mask))
 
     def _edges(self, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor], map_enc: MapEncoding,
-               group_size: int, tables: dict[str, FourierTable | None]) -> Edges:
+               group_size: int, tables: dict[str, FourierTable | VerifiedTable | None]) -> Edges:
         """Neighbourhoods and relative embeddings of R rows of agent slots: pose [R, A, T, 3],
         valid [R, A, T] (rows of one scene contiguous, R = b * group_size), ``t_edges`` from
         ``_temporal_edges``; ``tables`` optional "pl2a" / "a2a" edge tables."""

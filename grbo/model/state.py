@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from grbo.model.embed import FourierTable
+from grbo.model.embed import FourierTable, VerifiedTable
 from grbo.model.grid import GridIndex
 from grbo.model.packed import RelTable
 
@@ -84,5 +84,5 @@ class DecodeCache:
     k_t: list[Tensor]  # per layer [N, A, 18, inner]
     v_t: list[Tensor]
     t: int = 0  # next slot to process
-    tables: dict[str, FourierTable] | None = None  # edge-embedding tables (cfg.edge_table_size > 0)
+    tables: dict[str, FourierTable | VerifiedTable | None] | None = None  # edge-embedding tables (cfg.edge_table_size)
     record: list | None = None  # StepRecords of decoded slots (``begin(..., record=True)``), else None
