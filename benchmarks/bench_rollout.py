@@ -141,10 +141,10 @@ def run_one(num_agents: int, rollouts: int, mode: str, threads: int, precision: 
     return out
 
 
-def run_real(threads: int, precision: str, limit: int = 0, table: int = 0) -> dict:
+def run_real(threads: int, precision: str, limit: int = 0, table: int | None = None) -> dict:
     """32 rollouts x 16 steps of every real scene (``../shared/data/womd``), as CAT-K's reference
     measurement: per-scene wall and CPU seconds, median over the scenes (``table``: the engine's
-    edge lookup tables, -1 = verified (default), 0 = exact)."""
+    edge lookup tables, -1 = verified, 0 = exact, None = the engine's default)."""
     import statistics
 
     torch.set_num_threads(threads)
@@ -160,7 +160,8 @@ def run_real(threads: int, precision: str, limit: int = 0, table: int = 0) -> di
         return {}
     torch.manual_seed(0)
     policy = SmartPolicy(ModelConfig.preset("nano"), MotionVocab.default()).eval()
-    engine = RolloutEngine(precision=precision, edge_table_size=table)
+    kw = {} if table is None else {"edge_table_size": table}
+    engine = RolloutEngine(precision=precision, **kw)
     rows = []
     with torch.no_grad():
         for i, f in enumerate(files):
@@ -299,7 +300,8 @@ def _write(out: Path, result: dict, stem: str = "bench_rollout") -> None:
                      f"{r['peak_rss_mb']} | {r['load_average_after']:.1f} |")
     for r in result.get("real_scenes", []):
         t = r.get("edge_table", 0)
-        tables = ", verified edge tables" if t == -1 else f", edge tables {t}" if t else ", exact edge embeddings"
+        tables = (", the engine's default edge embeddings" if t is None else ", verified edge tables" if t == -1
+                  else f", edge tables {t}" if t else ", exact edge embeddings")
         lines += ["", f"Real scenes ({r['scenes']} WOMD scenes, 32 rollouts x 16 steps, {r['threads']} threads, "
                   f"{r['precision']}{tables}): median {r['median_wall_s']:.2f} s wall, "
                   f"{r['median_cpu_s']:.2f} s CPU per scene "

@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -31,35 +30,13 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data" / "womd"
 
 
-def rollout_worker(table: int | None) -> dict:
-    """32 x 16 rollouts of every real scene with this process's grbo."""
-    import resource
-    import time
+def rollout_worker(table: int | None, threads: int) -> dict:
+    """32 x 16 rollouts of every real scene with this process's grbo (``bench_rollout.run_real``)."""
+    from bench_rollout import run_real  # this script's folder is on sys.path
 
-    import torch
-
-    from grbo.data.womd import read_scenarios
-    from grbo.model.config import ModelConfig
-    from grbo.model.policy import SmartPolicy
-    from grbo.sim.rollout import RolloutEngine
-    from grbo.tokens.vocab import MotionVocab
-
-    torch.manual_seed(0)
-    policy = SmartPolicy(ModelConfig.preset("nano"), MotionVocab.default()).eval()
-    engine = RolloutEngine() if table is None else RolloutEngine(edge_table_size=table)
-    wall, cpu = [], []
-    with torch.no_grad():
-        for i, f in enumerate(sorted(SHARED.glob("*.tfrecord"))):
-            scn = next(iter(read_scenarios(f)))
-            if i == 0:  # warm-up
-                engine.rollout(policy, scn, "top_k", 1, gen=torch.Generator().manual_seed(0), k=48)
-            w, c = time.perf_counter(), time.process_time()
-            engine.rollout(policy, scn, "top_k", 32, gen=torch.Generator().manual_seed(0), k=48)
-            wall.append(time.perf_counter() - w)
-            cpu.append(time.process_time() - c)
-    return {"median_wall_s": statistics.median(wall), "median_cpu_s": statistics.median(cpu),
-            "wall_s": [round(x, 3) for x in wall], "cpu_s": [round(x, 3) for x in cpu],
-            "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}
+    res = run_real(threads, "fp32", table=table)
+    res["peak_rss_gb"] = res.pop("peak_rss_mb") / 1024
+    return res
 
 
 def train_worker(table: int | None, vocab: str) -> dict:
@@ -132,7 +109,7 @@ def main() -> None:
 
         torch.set_num_threads(args.threads)
         table = None if args.table == "none" else int(args.table)
-        res = rollout_worker(table) if args.worker == "rollout" else train_worker(table, args.vocab)
+        res = rollout_worker(table, args.threads) if args.worker == "rollout" else train_worker(table, args.vocab)
         print("COMPARE " + json.dumps(res), flush=True)
         return
     if not args.base or not (Path(args.base) / "grbo" / "__init__.py").is_file():

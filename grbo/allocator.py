@@ -4,8 +4,8 @@ PyTorch's CPU tensors come from ``malloc``. glibc serves blocks above its mmap t
 raised dynamically up to 32 MB) by fresh ``mmap`` calls and returns memory above its trim
 threshold to the system on every ``free``, so each step's multi-MB intermediates (edge
 embeddings, gathered keys) are page-faulted in again each time: measured, a relative-embedding
-pass over 120k edges 97 -> 56 ms and a 32 x 16 real-scene rollout ~8% faster with both
-thresholds raised. ``tune_malloc`` raises them once (grbo calls it on import); freed memory then
+pass over 120k edges 97 -> 56 ms and 32 x 16 real-scene rollouts 2-8% faster (three
+measurements) with both thresholds raised. ``tune_malloc`` raises them once (grbo calls it on import); freed memory then
 stays in the process for reuse, so resident memory stays near its peak instead of shrinking.
 Set ``GRBO_MALLOC_TUNE=0`` to keep glibc's defaults.
 """

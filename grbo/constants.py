@@ -102,3 +102,8 @@ CANONICAL_BOX = {0: (4.8, 2.0), 1: (1.0, 1.0), 2: (2.0, 1.0)}
 # ModelConfig.edge_table_size / RolloutEngine(edge_table_size=...): read the relative edge
 # embeddings from lookup tables verified against the exact ones (0 = exact, N > 0 = N points)
 AUTO_TABLE = -1
+
+
+def is_edge_table_size(n: int) -> bool:
+    """A valid edge_table_size: 0 (exact), AUTO_TABLE or a table of N >= 2 points."""
+    return n in (0, AUTO_TABLE) or n >= 2

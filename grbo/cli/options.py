@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from grbo.model.config import AUTO_TABLE
+from grbo.constants import AUTO_TABLE, is_edge_table_size
 
 
 def edge_table_size(text: str) -> int:
@@ -18,7 +18,7 @@ def edge_table_size(text: str) -> int:
         n = int(word)
     except ValueError:
         n = 1
-    if n != 0 and n < 2:
+    if not is_edge_table_size(n) or n == AUTO_TABLE:  # -1 is spelled "auto"
         raise argparse.ArgumentTypeError(f"--edge-table {text!r}: give auto, exact (0) or a size >= 2")
     return n
 

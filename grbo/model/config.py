@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from grbo.constants import AUTO_TABLE, STEPS_PER_TOKEN
+from grbo.constants import AUTO_TABLE, STEPS_PER_TOKEN, is_edge_table_size
 from grbo.errors import ConfigError
 
 __all__ = ["AUTO_TABLE", "PRESETS", "ModelConfig"]
@@ -64,7 +64,7 @@ class ModelConfig:
             "a2a_max_neighbors": self.a2a_max_neighbors >= 1,
             "dropout": 0.0 <= self.dropout < 1.0, "hist_drop_prob": 0.0 <= self.hist_drop_prob < 1.0,
             "map_shape_points": self.map_shape_points >= 2,
-            "edge_table_size": self.edge_table_size in (0, AUTO_TABLE) or self.edge_table_size >= 2,
+            "edge_table_size": is_edge_table_size(self.edge_table_size),
         }
         for name, ok in checks.items():
             if not ok:

@@ -143,10 +143,12 @@ class FourierEmbedding(nn.Module):
         if self.w1.dtype != torch.float32:  # a low-precision copy: its own rounding sets the bar
             tol = max(tol, 16 * torch.finfo(self.w1.dtype).eps)
         cacheable = not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
-        key = (tuple(lo), tuple(hi), tol, max_size, tuple((p.data_ptr(), p._version) for p in self.parameters()))
-        cached = self.__dict__.get("_verified")
-        if cacheable and cached is not None and cached[0] == key:
-            return cached[1]
+        key = None
+        if cacheable:
+            key = (tuple(lo), tuple(hi), tol, max_size, tuple((p.data_ptr(), p._version) for p in self.parameters()))
+            cached = self.__dict__.get("_verified")
+            if cached is not None and cached[0] == key:
+                return cached[1]
         size, table = min(max_size, self.__dict__.get("_verified_size", MIN_TABLE_SIZE)), None
         if self.__dict__.get("_verified_failed") or (not cacheable and rows is not None and rows < 2 * size):
             return None

@@ -311,8 +311,9 @@ class SmartPolicy(nn.Module):
 
     def _edge_table(self, name: str) -> FourierTable | VerifiedTable | None:
         """Lookup table of a radius-bounded edge embedding ("map", "pl2a", "a2a") over its input
-        ranges (distance [0, radius] m, angles [-pi, pi]), or None for exact evaluation
-        (cfg.edge_table_size 0, or AUTO_TABLE when no table is accurate enough)."""
+        ranges (distance [0, radius] m, angles [-pi, pi]): a FourierTable of cfg.edge_table_size
+        points, a VerifiedTable (AUTO_TABLE; built or not once the edge count is known), or None
+        for exact evaluation (0)."""
         c = self.cfg
         if c.edge_table_size == 0:
             return None

@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from grbo.constants import AUTO_TABLE
+from grbo.constants import AUTO_TABLE, is_edge_table_size
 from grbo.data.scenario import Scenario
 from grbo.errors import ConfigError
 from grbo.fsutil import atomic_write_json, atomic_write_text
@@ -58,7 +58,7 @@ class StudyConfig:
             parse_strategy(s)
         if not self.seeds:
             raise ConfigError("StudyConfig.seeds: need at least one seed")
-        if self.edge_table_size not in (0, AUTO_TABLE) and self.edge_table_size < 2:
+        if not is_edge_table_size(self.edge_table_size):
             raise ConfigError(f"StudyConfig.edge_table_size={self.edge_table_size}: {AUTO_TABLE} (auto), 0 (exact) "
                               "or >= 2 points")
 

@@ -32,6 +32,7 @@ from grbo.constants import (
     NUM_HISTORY_SLOTS,
     NUM_TOKEN_TYPES,
     STEPS_PER_TOKEN,
+    is_edge_table_size,
 )
 from grbo.data.agent_rows import agents_first, put_agent_rows, take_agent_rows
 from grbo.data.scenario import Scenario
@@ -90,7 +91,7 @@ class RolloutEngine:
             raise ValueError(f"precision={precision!r}: choose one of {sorted(PRECISIONS)}")
         if with_grad and precision != "fp32":
             raise ValueError("with_grad rollouts run in fp32 (the policy's own parameters)")
-        if edge_table_size not in (0, AUTO_TABLE) and edge_table_size < 2:
+        if not is_edge_table_size(edge_table_size):
             raise ValueError(f"edge_table_size={edge_table_size}: {AUTO_TABLE} (auto), 0 (exact) or >= 2 points")
         self.edge_table_size = edge_table_size
         self.with_grad, self.keep_logits, self.num_steps = with_grad, keep_logits, num_steps
