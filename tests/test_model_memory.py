@@ -103,6 +103,8 @@ def test_recompute_cuts_the_memory_kept_for_backward():
     assert tables.cfg.edge_table_size == -1
     kept_tables = _saved_bytes(tables, inp)
     assert kept_tables < 1.05 * kept_on, (kept_tables, kept_on)
+    # ... and the map edges of this scene did go through a table (enough edges under autograd)
+    assert tables.map_rel_emb.__dict__.get("_verified_size", 0) >= 1024
 
 
 def test_recompute_matches_on_a_real_scene():
