@@ -59,6 +59,31 @@ def test_packed_attention_equals_the_padded_layer_on_valid_queries(with_rel):
     assert torch.equal(packed[~valid], x[~valid])  # invalid queries keep their input
 
 
+@pytest.mark.parametrize("with_rel", [True, False])
+def test_indexed_inference_path_equals_the_autograd_path(with_rel):
+    torch.manual_seed(0)
+    h, heads, d, q, n, m = 32, 4, 8, 900, 40, 300
+    layer = GatedAttention(h, heads, d, 0.1, bipartite=True, has_rel=with_rel).eval()
+    for p in layer.parameters():  # away from the identity-like init: every projection matters
+        torch.nn.init.normal_(p, std=0.2)
+    idx, mask, valid, g = _neighbourhood(q, n, m, seed=3, prefix=False)
+    mask[:7] = False  # queries without any edge: aggregate zero, the gate passes the skip value
+    x = torch.randn(q, h, generator=g)
+    k, v = torch.randn(m, heads * d, generator=g), torch.randn(m, heads * d, generator=g)
+    rel = RelTable(torch.randn(int(mask.sum()) + 1, h, generator=g), real_edge_positions(mask)) if with_rel else None
+    rows = torch.arange(q)
+    plain = attend(layer, x, k, v, plan_buckets(rows, idx, mask, rel, valid))  # under autograd: forward
+    with torch.no_grad():
+        buckets = plan_buckets(rows, idx, mask, rel, valid, heads=heads)
+        fast = attend(layer, x, k, v, buckets)
+    assert all(b.indexed is not None for b in buckets)
+    assert all(b.indexed is None for b in plan_buckets(rows, idx, mask, rel, valid, heads=heads))
+    scale = plain[valid].abs().max()
+    err = (fast[valid] - plain[valid].detach()).abs().max()
+    assert err < 1e-5 * scale, (err, scale)
+    assert torch.equal(fast[~valid], x[~valid])
+
+
 def test_real_edge_positions_index_the_real_edges_in_order():
     mask = torch.tensor([[True, False, True], [False, False, False], [False, True, True]])
     assert real_edge_positions(mask).tolist() == [[0, 0, 1], [1, 1, 1], [1, 2, 3]]

@@ -8,6 +8,8 @@ neighbours (nearest ``n`` inside a radius), chunked so that memory stays bounded
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -107,6 +109,49 @@ def relative_pose_features(src_xy: Tensor, src_heading: Tensor, dst_xy: Tensor,
     return torch.stack([dist, angle, wrap_angle(src_heading - dst_heading)], -1)
 
 
+@dataclass(frozen=True)
+class IndexedNeighbours:
+    """Neighbourhoods of E queries as rows of flat tables, for ``GatedAttention.forward_indexed``
+    (built once per pass and shared by its layers). n neighbour columns, H heads, h rel width."""
+
+    key_rows: Tensor  # [E * n] int64 rows of the key table
+    value_rows: Tensor  # [E * H, n] int64 rows of the value table viewed as [M * H, head_dim]
+    bias: Tensor  # [E, 1, n] 0 on edges, the dtype's lowest value on masked columns
+    has_edge: Tensor  # [E, 1] 1 where the query has an edge, else 0 (its aggregate is zero)
+    rel: Tensor | None  # [E, n, h] the edges' normalised relative embeddings
+    rel_rows: Tensor | None  # [E * H, n] int64 rows of ``rel`` viewed as [E * n, h], per (query, head)
+
+    @staticmethod
+    def build(idx: Tensor, mask: Tensor, rel: Tensor | None, heads: int, dtype: torch.dtype) -> IndexedNeighbours:
+        """idx [E, n] key rows, mask [E, n], rel [E, n, h] (or None), ``heads`` of the layers."""
+        e, n = idx.shape
+        dev = idx.device
+        head = torch.arange(heads, device=dev).view(1, heads, 1)
+        bias = torch.zeros(e, 1, n, dtype=dtype, device=dev).masked_fill_(~mask.view(e, 1, n), torch.finfo(dtype).min)
+        rel_rows = None
+        if rel is not None:
+            query = torch.arange(e, device=dev).view(e, 1, 1)
+            rel_rows = (query * n + torch.arange(n, device=dev)).expand(e, heads, n).reshape(e * heads, n)
+        return IndexedNeighbours(key_rows=idx.reshape(-1), value_rows=(idx.unsqueeze(1) * heads + head).reshape(-1, n),
+                                 bias=bias, has_edge=mask.any(-1, keepdim=True).to(dtype), rel=rel, rel_rows=rel_rows)
+
+
+@dataclass(frozen=True)
+class FusedWeights:
+    """``GatedAttention``'s projections of the normalised query for ``forward_indexed``: weight
+    [3 inner (+ H), h] gives the scaled query, the query part of the gate, the skip value (and the
+    scaled q . bk per head); rel_query [H*h, h] the scaled Wk^T q per head; rel_value [H*h, inner] the
+    block-diagonal Wv; gate_m [inner, inner] the value part of the gate."""
+
+    weight: Tensor
+    bias: Tensor
+    gate_m: Tensor
+    rel_query: Tensor | None = None
+    rel_query_bias: Tensor | None = None
+    rel_value: Tensor | None = None
+    rel_value_bias: Tensor | None = None
+
+
 class GatedAttention(nn.Module):
     """One SMART attention layer over gathered neighbours (pre-norm, gated update, FFN).
 
@@ -173,7 +218,74 @@ class GatedAttention(nn.Module):
             # sum_e a_e (Wv r_e + bv) = Wv (sum_e a_e r_e) + bv sum_e a_e
             r_sum = torch.bmm(att, relf)  # [E, H, h]
             m = m + torch.einsum("ehc,hdc->ehd", r_sum, wv) + att.sum(-1).unsqueeze(-1) * bv
-        m = m.reshape(*lead, hd * d)
+        return self._update(x, xd, m.reshape(*lead, hd * d))
+
+    def forward_indexed(self, x: Tensor, k_table: Tensor, v_table: Tensor, nb: IndexedNeighbours) -> Tensor:
+        """``forward`` for inference, reading values straight from the key tables: x [E, h], k_table,
+        v_table [M, inner] (rows that ``nb`` indexes) -> [E, h], the same values up to float rounding.
+        The attention-weighted sums (of values and of relative embeddings) are ``embedding_bag`` row
+        sums (one fused kernel each, about twice as fast on CPUs as the small batched matmuls of
+        ``forward``; values are never gathered per edge), scores come out [E, H, n] (softmax over the
+        last axis) with the mask as a precomputed bias, and every projection of the normalised query
+        is one matmul (``_fused_weights``). Its backward is slow:
+        under autograd use ``forward``."""
+        hd, d = self.num_heads, self.head_dim
+        inner, e, n = hd * d, x.shape[0], nb.bias.shape[-1]
+        fw = self._fused_weights(nb.rel is not None)
+        xd = self.norm_dst(x)
+        proj = F.linear(xd, fw.weight, fw.bias)  # [E, 3 inner (+ H)]: scaled q, gate part, skip (, q . bk)
+        q = proj[:, :inner].reshape(e, hd, d)
+        kf = k_table.index_select(0, nb.key_rows).view(e, n, inner)
+        bias = nb.bias if nb.rel is None else nb.bias + proj[:, 3 * inner:].unsqueeze(-1)
+        score = torch.baddbmm(bias, _head_blocks(q).transpose(1, 2), kf.transpose(1, 2))  # [E, H, n]
+        if nb.rel is not None:
+            q_rel = F.linear(xd, fw.rel_query, fw.rel_query_bias).view(e, hd, -1)  # [E, H, h] = Wk^T q
+            score = torch.baddbmm(score, q_rel, nb.rel.transpose(1, 2))
+        att = torch.softmax(score, dim=-1).reshape(e * hd, n)
+        m = F.embedding_bag(nb.value_rows, v_table.reshape(-1, d), per_sample_weights=att, mode="sum")
+        m = m.view(e, inner)
+        if nb.rel is not None:
+            r_sum = F.embedding_bag(nb.rel_rows, nb.rel.view(e * n, -1), per_sample_weights=att, mode="sum").view(e, -1)
+            m = torch.addmm(m + fw.rel_value_bias, r_sum, fw.rel_value)  # + Wv (sum_e a_e r_e) + bv
+        m = m * nb.has_edge
+        gate = torch.sigmoid(torch.addmm(proj[:, inner:2 * inner], m, fw.gate_m))
+        m = m + gate * (proj[:, 2 * inner:3 * inner] - m)
+        x = x + self.post_norm(self.to_out(m))
+        return x + self.ff_post_norm(self.ff(self.ff_pre_norm(x)))
+
+    def _fused_weights(self, has_rel: bool) -> FusedWeights:
+        """The projections of the normalised query as one matrix (``FusedWeights``); cached until a
+        parameter changes (inference only)."""
+        used = [self.to_q.weight, self.to_q.bias, self.to_g.weight, self.to_g.bias, self.to_s.weight, self.to_s.bias]
+        if has_rel:
+            assert self.norm_rel is not None and self.to_k_rel is not None and self.to_v_rel is not None
+            used += [self.norm_rel.weight, self.norm_rel.bias, self.to_k_rel.weight, self.to_v_rel.weight,
+                     self.to_v_rel.bias]
+        key = (has_rel, used[0].dtype, tuple((p.data_ptr(), p._version) for p in used))
+        cached = self.__dict__.get("_fused")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        hd, d = self.num_heads, self.head_dim
+        inner, h = hd * d, self.to_q.in_features
+        wq, bq = self.to_q.weight * self.scale, self.to_q.bias * self.scale  # [inner, h], [inner]
+        g_m, g_x = self.to_g.weight[:, :inner], self.to_g.weight[:, inner:]
+        ws, bs = [wq, g_x, self.to_s.weight], [bq, self.to_g.bias, self.to_s.bias]
+        rel = {}
+        if has_rel:
+            wk, bk, wv, bv = self._rel_weights()  # [H, d, h], [H, d]
+            wqh, bqh = wq.view(hd, d, h), bq.view(hd, d)
+            ws.append(torch.einsum("hd,hdx->hx", bk, wqh))  # q . bk per head
+            bs.append((bk * bqh).sum(-1))
+            rel = dict(rel_query=torch.einsum("hdc,hdx->hcx", wk, wqh).reshape(hd * h, h),
+                       rel_query_bias=torch.einsum("hdc,hd->hc", wk, bqh).reshape(hd * h),
+                       rel_value=torch.block_diag(*[wv[i].t() for i in range(hd)]), rel_value_bias=bv.reshape(inner))
+        out = FusedWeights(weight=torch.cat(ws), bias=torch.cat(bs), gate_m=g_m.t(), **rel)
+        self.__dict__["_fused"] = (key, out)
+        return out
+
+    def _update(self, x: Tensor, xd: Tensor, m: Tensor) -> Tensor:
+        """Gated update, output projection and feed-forward block: x, xd (normalised x) [..., h],
+        m [..., inner] the aggregated values -> [..., h]."""
         gate = torch.sigmoid(self.to_g(torch.cat([m, xd], -1)))
         m = m + gate * (self.to_s(xd) - m)
         x = x + self.post_norm(self.to_out(m))

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from grbo.model.attention import GatedAttention
+from grbo.model.attention import GatedAttention, IndexedNeighbours
 
 MAX_BUCKETS = 4
 BUCKET_OVERHEAD_COLUMNS = 4096  # fixed cost of one more group, in (query x column) units (measured on CPU)
@@ -60,15 +60,19 @@ class Bucket:
     idx: Tensor  # [Qb, nb] int64 rows of the key table
     mask: Tensor  # [Qb, nb] bool
     rel: Tensor | None  # [Qb, nb, h] (shared by the layers of one pass)
+    indexed: IndexedNeighbours | None = None  # the same for ``GatedAttention.forward_indexed`` (inference)
 
 
 def plan_buckets(rows: Tensor, idx: Tensor, mask: Tensor, rel: RelTable | None, valid: Tensor, *,
-                 max_buckets: int = MAX_BUCKETS, overhead: int = BUCKET_OVERHEAD_COLUMNS) -> list[Bucket]:
+                 max_buckets: int = MAX_BUCKETS, overhead: int = BUCKET_OVERHEAD_COLUMNS, heads: int = 0,
+                 dtype: torch.dtype = torch.float32) -> list[Bucket]:
     """Group the valid queries of one attention type.
 
     rows [Q] each query's row in the flat features, idx [Q, n] flat key rows, mask [Q, n], rel
     with pos [Q, n] (or None), valid [Q]. Returns the buckets (none when no query is valid); together
-    they hold every valid query exactly once, each with all of its real edges.
+    they hold every valid query exactly once, each with all of its real edges. With ``heads`` (the
+    layers' head count) and autograd off, each bucket also carries its ``IndexedNeighbours`` (compute
+    dtype ``dtype``), and ``attend`` takes the inference path.
     """
     keep = torch.nonzero(valid.reshape(-1)).squeeze(1)
     q = int(keep.numel())
@@ -87,8 +91,12 @@ def plan_buckets(rows: Tensor, idx: Tensor, mask: Tensor, rel: RelTable | None, 
         dense = rel.rows.index_select(0, pos)
         parts = dense.split([int(sel.numel()) * nb for sel, nb in zip(sels, widths)])
         rels = [part.view(int(sel.numel()), nb, -1) for part, sel, nb in zip(parts, sels, widths)]
-    return [Bucket(rows=rows.index_select(0, sel), idx=idx[:, :nb].index_select(0, sel),
-                   mask=mask[:, :nb].index_select(0, sel), rel=r) for sel, nb, r in zip(sels, widths, rels)]
+    out = []
+    for sel, nb, r in zip(sels, widths, rels):
+        b_idx, b_mask = idx[:, :nb].index_select(0, sel), mask[:, :nb].index_select(0, sel)
+        fast = IndexedNeighbours.build(b_idx, b_mask, r, heads, dtype) if heads and not torch.is_grad_enabled() else None
+        out.append(Bucket(rows=rows.index_select(0, sel), idx=b_idx, mask=b_mask, rel=r, indexed=fast))
+    return out
 
 
 def _best_cuts(extent: Tensor, max_buckets: int, overhead: int) -> tuple[list[int], list[int]]:
@@ -112,6 +120,9 @@ def attend(layer: GatedAttention, x: Tensor, k: Tensor, v: Tensor, buckets: list
     """One attention layer over packed queries: x [Q, h], key table k, v [M, inner] -> [Q, h]
     (rows in no bucket are returned unchanged)."""
     for b in buckets:
+        if b.indexed is not None and not torch.is_grad_enabled():
+            x = x.index_copy(0, b.rows, layer.forward_indexed(x.index_select(0, b.rows), k, v, b.indexed))
+            continue
         shape = (*b.idx.shape, k.shape[-1])
         flat = b.idx.reshape(-1)
         out = layer(x.index_select(0, b.rows), k.index_select(0, flat).view(shape),

@@ -148,7 +148,7 @@ class SmartPolicy(nn.Module):
         b, s, h = x.shape
         flat_idx = flat_key_rows(idx, s).reshape(b * s, -1)
         buckets = plan_buckets(torch.arange(b * s, device=idx.device), flat_idx, mask.reshape(b * s, -1),
-                               rel.with_pos(rel.pos.reshape(b * s, -1)), valid)
+                               rel.with_pos(rel.pos.reshape(b * s, -1)), valid, **self._indexed())
         x = x.reshape(b * s, h)
         for layer in self.map_layers:
             k, v = layer.project_source(x)
@@ -156,6 +156,10 @@ class SmartPolicy(nn.Module):
         x = masked_fill_rows(x.reshape(b, s, h), valid)
         grid = maybe_grid(xy, valid, c.pl2a_radius)
         return MapEncoding(feat=x, pose=pose, valid=valid, kv=self._map_kv(x), grid=grid)
+
+    def _indexed(self) -> dict[str, Any]:
+        """``plan_buckets`` options of this policy's inference path (head count, compute dtype)."""
+        return {"heads": self.cfg.num_heads, "dtype": self.dtype}
 
     def _map_kv(self, feat: Tensor) -> list[tuple[Tensor, Tensor]]:
         """Map-to-agent keys and values of every agent layer from map features [B, S, h]."""
@@ -380,7 +384,7 @@ class SmartPolicy(nn.Module):
         x = x.reshape(-1, h)
         for i in range(self.cfg.num_agent_layers):
             k, v = temporal_kv(i, x.view(r, a, t, h))
-            plans = plans or self._agent_buckets(e, map_enc, r, a, t, k.shape[2])
+            plans = plans or self._agent_buckets(e, map_enc, r, a, t, k.shape[2], self._indexed())
             x = attend(self.t_layers[i], x, k.reshape(-1, k.shape[-1]), v.reshape(-1, v.shape[-1]), plans[0])
             km, vm = map_enc.kv[i]
             x = attend(self.pl2a_layers[i], x, km.reshape(-1, km.shape[-1]), vm.reshape(-1, vm.shape[-1]), plans[1])
@@ -389,27 +393,29 @@ class SmartPolicy(nn.Module):
         return x.view(r, a, t, h)
 
     @staticmethod
-    def _agent_buckets(e: Edges, map_enc: MapEncoding, r: int, a: int, t: int, t_keys: int) -> list[list[Bucket]]:
+    def _agent_buckets(e: Edges, map_enc: MapEncoding, r: int, a: int, t: int, t_keys: int,
+                       fast: dict[str, Any]) -> list[list[Bucket]]:
         """Packed temporal, map-agent and agent-agent neighbourhoods of the valid agent slots, over the
         flat slot order (r, a, t): keys are rows of the flat temporal table [R*A*T', inner], of the
-        flat map table [b*S, inner] and of the flat slots themselves."""
+        flat map table [b*S, inner] and of the flat slots themselves (``fast``: ``plan_buckets``
+        options of the inference path)."""
         dev, q = e.valid.device, r * a * t
         rows, valid = torch.arange(q, device=dev), e.valid.reshape(-1)
         span = e.t_src.shape[1]
         t_idx = (torch.arange(r * a, device=dev).view(-1, 1, 1) * t_keys + e.t_src).reshape(q, span)
         t_rel = e.t_rel.with_pos(e.t_rel.pos.reshape(q, span))
-        temporal = plan_buckets(rows, t_idx, e.t_mask.reshape(q, span), t_rel, valid)
+        temporal = plan_buckets(rows, t_idx, e.t_mask.reshape(q, span), t_rel, valid, **fast)
         s = map_enc.pose.shape[1]
         m_idx = flat_key_rows(e.m_idx, s).reshape(q, -1)
         m_rel = e.m_rel.with_pos(e.m_rel.pos.reshape(q, -1))
-        to_map = plan_buckets(rows, m_idx, e.m_mask.reshape(q, -1), m_rel, valid)
+        to_map = plan_buckets(rows, m_idx, e.m_mask.reshape(q, -1), m_rel, valid, **fast)
         # agent-agent queries are ordered (r, t, a); their rows and keys in the (r, a, t) order
         rt = torch.arange(r * t, device=dev)
         base = (rt // t) * (a * t) + rt % t  # [R*T] row of agent 0 at (r, t)
         a_rows = (base.unsqueeze(1) + torch.arange(a, device=dev) * t).reshape(q)
         a_idx = (base.view(-1, 1, 1) + e.a_idx * t).reshape(q, -1)
         a_rel = e.a_rel.with_pos(e.a_rel.pos.reshape(q, -1))
-        agents = plan_buckets(a_rows, a_idx, e.a_mask.reshape(q, -1), a_rel, valid.index_select(0, a_rows))
+        agents = plan_buckets(a_rows, a_idx, e.a_mask.reshape(q, -1), a_rel, valid.index_select(0, a_rows), **fast)
         return [temporal, to_map, agents]
 
     def _logits(self, x: Tensor, pose: Tensor, goal: Tensor, goal_valid: Tensor) -> Tensor:
