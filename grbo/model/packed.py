@@ -91,10 +91,10 @@ def plan_buckets(rows: Tensor, idx: Tensor, mask: Tensor, rel: RelTable | None, 
         dense = rel.rows.index_select(0, pos)
         parts = dense.split([int(sel.numel()) * nb for sel, nb in zip(sels, widths)])
         rels = [part.view(int(sel.numel()), nb, -1) for part, sel, nb in zip(parts, sels, widths)]
-    out = []
+    out, indexed = [], bool(heads) and not torch.is_grad_enabled()
     for sel, nb, r in zip(sels, widths, rels):
         b_idx, b_mask = idx[:, :nb].index_select(0, sel), mask[:, :nb].index_select(0, sel)
-        fast = IndexedNeighbours.build(b_idx, b_mask, r, heads, dtype) if heads and not torch.is_grad_enabled() else None
+        fast = IndexedNeighbours.build(b_idx, b_mask, r, heads, dtype) if indexed else None
         out.append(Bucket(rows=rows.index_select(0, sel), idx=b_idx, mask=b_mask, rel=r, indexed=fast))
     return out
 
