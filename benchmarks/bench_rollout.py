@@ -4,6 +4,7 @@ KV cache over recomputing every step's prefix, peak memory, and where the time g
 
     .venv/bin/python benchmarks/bench_rollout.py --out benchmarks/results [--threads 2] [--quick]
     .venv/bin/python benchmarks/bench_rollout.py --real-only --threads 2   # -> bench_rollout_real.*
+    .venv/bin/python benchmarks/bench_rollout.py --workers-compare         # -> bench_rollout_workers.*
 
 Scenes: a real WOMD scene's map and agents (``../shared/data/womd``) with its simulated agents
 copied (shifted 3-8 m) or cut to reach 16 / 64 / 128 agents; a synthetic map if the data is
@@ -178,6 +179,59 @@ def run_real(threads: int, precision: str, limit: int = 0, table: int | None = N
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
 
+def workers_compare(out: Path, rounds: int = 2) -> None:
+    """Throughput of the product command over every real scene (32 rollouts x 16 steps, nano, random
+    weights, fp32): ``grbo rollout --workers 1`` (one process, 2 threads) against ``--workers 2``
+    (two processes over the scenes, one thread each), alternating, each timed whole (process start,
+    policy load, reading, writing). -> bench_rollout_workers.{json,md}."""
+    import tempfile
+
+    from grbo.data.womd import read_scenarios
+    from grbo.fsutil import atomic_write_json, atomic_write_text
+    from grbo.model.checkpoint import save_checkpoint
+    from grbo.model.config import ModelConfig
+    from grbo.model.policy import SmartPolicy
+    from grbo.tokens.vocab import MotionVocab
+
+    data = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
+    files = sorted(data.glob("*.tfrecord"))
+    if not files:
+        raise SystemExit(f"no scenes in {data}")
+    steps = sum(32 * 16 * int(next(iter(read_scenarios(f))).agents.sim_mask.sum()) for f in files)
+    work = Path(tempfile.mkdtemp(prefix="bench_workers_"))
+    vocab = MotionVocab.default()
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(work / "nano.pt", SmartPolicy(ModelConfig.preset("nano"), vocab), vocab)
+    runs: list[dict] = []
+    for r in range(rounds):
+        for workers, threads in ((1, 2), (2, 1)):
+            env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+            cmd = [sys.executable, "-m", "grbo", "rollout", "--checkpoint", str(ckpt), "--data", str(data),
+                   "--rollouts", "32", "--device", "cpu", "--workers", str(workers),
+                   "--out", str(work / f"o{r}{workers}")]
+            wall = time.perf_counter()
+            subprocess.run(cmd, check=True, capture_output=True, env=env)
+            wall = time.perf_counter() - wall
+            runs.append({"round": r, "workers": workers, "threads_per_process": threads, "wall_s": round(wall, 2),
+                         "s_per_scene": round(wall / len(files), 3),
+                         "agent_token_steps_per_s": round(steps / wall, 1)})
+    best = {w: min(x["wall_s"] for x in runs if x["workers"] == w) for w in (1, 2)}
+    res = {"scenes": len(files), "agent_token_steps": steps, "cpu": _cpu_name(), "runs": runs,
+           "best_wall_s": best, "workers_speedup": round(best[1] / best[2], 2),
+           "vs_catk": {w: round(steps / best[w] / CATK_RATE, 2) for w in (1, 2)}}
+    atomic_write_json(out / "bench_rollout_workers.json", res)
+    lines = ["# `grbo rollout` throughput over the real scenes", "",
+             f"{len(files)} WOMD scenes, 32 rollouts x 16 token steps, nano (random weights), fp32, CPU {res['cpu']}; "
+             "whole command timed (process start, policy load, reading and writing included).", "",
+             "| round | processes x threads | wall s | s per scene | agent-token-steps/s |", "|---|---|---|---|---|"]
+    lines += [f"| {x['round']} | {x['workers']} x {x['threads_per_process']} | {x['wall_s']} | {x['s_per_scene']} | "
+              f"{x['agent_token_steps_per_s']} |" for x in runs]
+    lines += ["", f"Best of each: 2 x 1 is {res['workers_speedup']}x 1 x 2; vs CAT-K's ~{CATK_RATE:.0f} "
+              f"agent-token-steps/s: {res['vs_catk'][1]}x (1 x 2), {res['vs_catk'][2]}x (2 x 1)."]
+    atomic_write_text(out / "bench_rollout_workers.md", "\n".join(lines) + "\n")
+    print("\n".join(lines), flush=True)
+
+
 def _shares(prof: cProfile.Profile, total: float) -> dict[str, float]:
     """Share of CPU time in the main parts of a decoding step."""
     stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
@@ -212,10 +266,14 @@ def main() -> None:
     ap.add_argument("--real", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--table", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--real-only", action="store_true", help="only the real-scene runs (CAT-K's setting)")
+    ap.add_argument("--workers-compare", action="store_true",
+                    help="throughput of `grbo rollout` over the real scenes: 1 process x 2 threads vs 2 x 1")
     args = ap.parse_args()
     if args.real:
         print(json.dumps(run_real(args.threads, args.precision, table=args.table)))
         return
+    if args.workers_compare:
+        return workers_compare(Path(args.out))
     if args.one:
         print(json.dumps(run_one(args.agents, args.rollouts, args.mode, args.threads, args.precision)))
         return

@@ -1,13 +1,15 @@
 """Pre-training throughput (scenes/s) and peak memory for SMART-nano and -mini on 4-scene batches.
 
     .venv/bin/python benchmarks/bench_train.py --out benchmarks/results [--models nano mini]
-        [--steps 4] [--warmup 2] [--threads 2] [--data real|synth] [--precision fp32 bf16]
+        [--steps 4] [--warmup 2] [--threads 2] [--data real|synth] [--precision fp32 bf16] [--ddp N]
 
 Each model trains in its own subprocess (so peak RSS is that model's alone) through the real path:
 ``grbo.train.loop.run_pretrain`` (Lightning loop, data loading, tokenization, forward, backward,
 AdamW, grad clipping). scenes/s = 4 / step period, median over the steps after ``--warmup``;
 every (model, precision) pair runs one after another in the same invocation (ratios side by side).
 ``bf16`` is Lightning's bf16-mixed autocast (AMX matmuls on Sapphire Rapids CPUs).
+``--ddp N``: the same 4-scene global batch as N DDP processes on the CPU (``trainer.strategy=ddp``,
+gloo), 4 / N scenes and ``--threads`` threads each; peak RSS is then the sum of the processes' peaks.
 ``real`` uses the 17 WOMD scenes in ../shared/data/womd (what the CAT-K reference figures were
 measured on) with a 2048-token vocabulary built from them; ``synth`` uses generated scenes.
 Reference (issue 3): CAT-K SMART-nano ~0.5 scenes/s at 6.7 GB peak on this CPU (2 threads).
@@ -91,6 +93,7 @@ def worker(args: argparse.Namespace) -> None:
     if torch.cuda.is_available():
         res["gpu"] = torch.cuda.get_device_name(0)
         res["peak_gpu_gb"] = torch.cuda.max_memory_allocated() / 2**30
+    res["rank"] = int(os.environ.get("LOCAL_RANK", "0"))
     print("BENCH " + json.dumps(res), flush=True)
 
 
@@ -111,6 +114,7 @@ def main() -> None:
                    "model.recompute_edges=false")
     p.add_argument("--malloc-mmap-threshold", type=int, default=0,
                    help="bytes; glibc MALLOC_MMAP_THRESHOLD_ for the workers (0: glibc's dynamic default)")
+    p.add_argument("--ddp", type=int, default=1, help="DDP processes on the CPU sharing each 4-scene batch")
     p.add_argument("--baseline", action="store_true",
                    help="also run nano fp32 with model.recompute_edges=false and the glibc default allocator")
     args = p.parse_args()
@@ -119,7 +123,11 @@ def main() -> None:
         return
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
     vocab, paths = _vocab(args.data, work)
-    runs = [(m, prec, args.set, args.malloc_mmap_threshold, "current")
+    if 4 % args.ddp:
+        raise SystemExit(f"--ddp {args.ddp}: must divide the 4-scene batch")
+    ddp = [f"trainer.devices={args.ddp}", "trainer.strategy=ddp", "trainer.accelerator=cpu",
+           f"data.batch_size={4 // args.ddp}"] if args.ddp > 1 else []
+    runs = [(m, prec, [*ddp, *args.set], args.malloc_mmap_threshold, "current" if args.ddp == 1 else f"ddp x{args.ddp}")
             for m in args.models for prec in args.precision]
     if args.baseline:  # the previous training path, side by side: edge intermediates stored, glibc default
         runs.insert(0, ("nano", "fp32", [*args.set, "model.recompute_edges=false"], 0, "baseline"))
@@ -144,11 +152,14 @@ def _run(args: argparse.Namespace, work: Path, vocab: Path, paths: list[str], mo
     if mmap_threshold > 0:
         env["MALLOC_MMAP_THRESHOLD_"] = str(mmap_threshold)
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO)
-    line = [x for x in proc.stdout.splitlines() if x.startswith("BENCH ")]
-    if proc.returncode or not line:
+    lines = [json.loads(x[6:]) for x in proc.stdout.splitlines() if x.startswith("BENCH ")]
+    if proc.returncode or not lines:
         raise SystemExit(f"bench worker {model} {prec} failed:\n{proc.stderr[-3000:]}")
-    res = json.loads(line[-1][6:])
-    res.update(overrides=sets, malloc_mmap_threshold=mmap_threshold)
+    ranks = {r["rank"]: r for r in lines}  # DDP: every process prints its own line
+    res = dict(ranks[0])
+    res.update(overrides=sets, malloc_mmap_threshold=mmap_threshold, processes=len(ranks),
+               peak_rss_gb=sum(r["peak_rss_gb"] for r in ranks.values()),
+               peak_rss_gb_per_process=[ranks[k]["peak_rss_gb"] for k in sorted(ranks)])
     return res
 
 

@@ -84,3 +84,28 @@ def test_grbo_rollout_writes_wosac_shaped_npz(tmp_path):
     assert np.array_equal(np.load(out2)["x"], z["x"])
     assert main(["rollout", "--checkpoint", str(tmp_path / "nope.pt"), "--data", str(data),
                  "--out", str(tmp_path / "x.npz")]) == 2
+
+
+def test_grbo_rollout_workers_write_the_same_files_as_one_process(tmp_path):
+    womd = shared_dir() / "data" / "womd"
+    names = ["gpudrive_bada21415c031740", "smart_1ce0b4bbd35a6ad1", "smart_1d71990efc3c6c0e"]
+    if not womd.is_dir():
+        pytest.skip("../shared/data/womd not present")
+    from grbo.cli.main import main
+
+    vocab = MotionVocab.default()
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp_path / "nano.pt", SmartPolicy(ModelConfig.preset("nano"), vocab), vocab)
+    data = [str(womd / f"{n}.tfrecord") for n in names]
+    base = ["rollout", "--checkpoint", str(ckpt), "--data", *data, "--rollouts", "3", "--seed", "5", "--device", "cpu"]
+    assert main([*base, "--out", str(tmp_path / "one")]) == 0
+    assert main([*base, "--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+    for n in names:
+        sid = n.split("_", 1)[1]
+        a, b = np.load(tmp_path / "one" / f"{sid}.npz"), np.load(tmp_path / "two" / f"{sid}.npz")
+        assert a["x"].shape[0] == 3 and a["x"].shape[1] > 0
+        for key in ("x", "y", "heading", "object_id"):
+            assert np.array_equal(a[key], b[key]), (n, key)
+    assert main([*base, "--out", str(tmp_path / "x"), "--workers", "0"]) == 2
+    bad = [a if a != str(ckpt) else str(tmp_path / "nope.pt") for a in base]
+    assert main([*bad, "--out", str(tmp_path / "x"), "--workers", "2"]) == 2  # fails before any worker starts

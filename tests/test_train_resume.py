@@ -9,7 +9,7 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
-from _train_helpers import MICRO, build_test_vocab, losses, make_cfg, read_log
+from _train_helpers import CONFIGS, MICRO, VOCAB_SIZE, build_test_vocab, losses, make_cfg, read_log
 
 from grbo.train.config import PretrainConfig, load_config
 from grbo.train.loop import AtomicCheckpointIO, run_pretrain
@@ -72,3 +72,29 @@ def test_checkpoints_are_complete_and_written_atomically(vocab_path, tmp_path):
     assert not [p for p in res.last_checkpoint.parent.iterdir() if p.name.endswith(".tmp")]
 
 
+
+
+@pytest.mark.slow
+def test_cpu_ddp_pretraining_runs_two_processes(tmp_path):
+    """`grbo pretrain` with two DDP processes on the CPU (gloo), as the README suggests for small CPUs:
+    each rank trains on its own half of every batch, rank 0 exports the policy."""
+    import os
+    import subprocess
+    import sys
+
+    from grbo.model.checkpoint import load_policy
+
+    vocab = build_test_vocab(tmp_path / "vocab.npz")
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "grbo", "pretrain", "--config", str(CONFIGS / "experiment" / "pretrain_overfit4.yaml"),
+           f"vocab={vocab}", f"model.vocab_size={VOCAB_SIZE}", "data.synthetic.density=0.5", *MICRO,
+           "trainer.accelerator=cpu", "trainer.devices=2", "trainer.strategy=ddp", "data.batch_size=2",
+           "trainer.max_steps=3", "trainer.log_every=1", "trainer.progress_bar=false", "--out", str(out)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = read_log(out)[-1]
+    assert [int(r["step"]) for r in rows] == [0, 1, 2]
+    assert all(math.isfinite(float(r["train/loss"])) for r in rows)
+    policy, _, meta = load_policy(out / "policy.pt")
+    assert meta["global_step"] == 3

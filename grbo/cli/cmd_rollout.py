@@ -2,6 +2,7 @@
 
     grbo rollout --checkpoint CKPT --data PATH... --rollouts 32 --out FILE_OR_DIR
                  [--sampler top_k --k 48 --temperature 1.0 --p 0.9 --seed S --device cpu]
+                 [--workers N]
 
 Output: one .npz per scene. With one scene and --out ending in .npz, that file; otherwise --out
 is a folder holding <scenario_id>.npz. Each file holds:
@@ -14,12 +15,15 @@ is a folder holding <scenario_id>.npz. Each file holds:
   scenario_id       str     []
   sampler           str     []          sampler name and options, e.g. "top_k k=48 temperature=1.0"
 
-All rollouts of a scene draw from one torch.Generator seeded with S (same S -> same file).
+All rollouts of a scene draw from one torch.Generator seeded with S (same S -> same file, whatever
+the number of --workers: N processes over the scenes, one thread each, for throughput on CPUs,
+where one process with N threads scales poorly on these small operations).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import time
 from pathlib import Path
@@ -54,38 +58,115 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="network compute precision (bf16: faster on AMX CPUs and GPUs)")
     add_edge_table(p, "rollouts")
     p.add_argument("--limit", type=int, default=0, help="stop after N scenes (0: all)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes over the scenes, one thread each (CPU; same files as 1)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from grbo.data.womd import read_scenarios
-    from grbo.model.checkpoint import load_policy
-    from grbo.sim.rollout import RolloutEngine
 
     if args.rollouts < 1:
         raise ConfigError(f"--rollouts={args.rollouts}: must be >= 1")
-    policy, _, _ = load_policy(args.checkpoint, args.device)
+    if args.workers < 1:
+        raise ConfigError(f"--workers={args.workers}: must be >= 1")
+    if args.workers > 1 and args.device != "cpu":
+        raise ConfigError(f"--workers={args.workers} is for the CPU; on {args.device} use one process")
     options = {name: getattr(args, name) for name in _SAMPLER_OPTIONS[args.sampler]}
-    label = " ".join([args.sampler] + [f"{k}={v}" for k, v in options.items()])
+    job = RolloutJob(checkpoint=str(args.checkpoint), device=args.device, precision=args.precision,
+                     edge_table=args.edge_table, sampler=args.sampler, options=options, rollouts=args.rollouts,
+                     seed=args.seed, label=" ".join([args.sampler] + [f"{k}={v}" for k, v in options.items()]))
     out = Path(args.out)
-    engine = RolloutEngine(precision=args.precision, edge_table_size=args.edge_table)
-    scenes = read_scenarios(args.data)
-    written: list[Path] = []
-    start = time.perf_counter()
-    for i, scn in enumerate(scenes):
-        if args.limit and i >= args.limit:
-            break
-        if i == 1 and out.suffix == ".npz":
-            raise ConfigError(f"--out {out} names one file but --data holds several scenes; give a folder")
-        gen = torch.Generator(device=args.device).manual_seed(args.seed)
-        ro = engine.rollout(policy, scn, args.sampler, args.rollouts, gen=gen, **options)
-        path = out if out.suffix == ".npz" else out / f"{scn.scenario_id[0]}.npz"
-        written.append(write_rollout_npz(path, scn, ro.traj, label))
-        print(f"rollout: {scn.scenario_id[0]}: {int(scn.agents.sim_mask.sum())} agents x {args.rollouts} "
-              f"rollouts -> {path} ({time.perf_counter() - start:.1f} s)")
+    scenes = _limited(read_scenarios(args.data), args.limit, out)
+    start, written = time.perf_counter(), 0
+    if args.workers == 1:
+        job.load()
+        results = (job.run_scene(scn, _scene_path(out, scn)) for scn in scenes)
+        written = _report(results, args.rollouts, start)
+    else:
+        import multiprocessing as mp
+
+        from grbo.model.checkpoint import load_policy
+
+        load_policy(job.checkpoint, "cpu")  # a bad checkpoint fails here, not in every worker's start
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(args.workers, initializer=_init_worker, initargs=(job,)) as pool:
+            jobs = ((scn.to("cpu").to_numpy(), str(_scene_path(out, scn))) for scn in scenes)
+            written = _report(pool.imap(_worker_scene, jobs), args.rollouts, start)
+            pool.close()
+            pool.join()
     if not written:
         raise ConfigError(f"--data {' '.join(args.data)} holds no scenes")
     return 0
+
+
+@dataclasses.dataclass
+class RolloutJob:
+    """What ``grbo rollout`` does to each scene (picklable: sent to worker processes)."""
+
+    checkpoint: str
+    device: str
+    precision: str
+    edge_table: int
+    sampler: str
+    options: dict
+    rollouts: int
+    seed: int
+    label: str
+    policy: object = None
+    engine: object = None
+
+    def load(self) -> None:
+        from grbo.model.checkpoint import load_policy
+        from grbo.sim.rollout import RolloutEngine
+
+        self.policy = load_policy(self.checkpoint, self.device)[0]
+        self.engine = RolloutEngine(precision=self.precision, edge_table_size=self.edge_table)
+
+    def run_scene(self, scn, path: Path) -> tuple[str, int, Path]:
+        """Roll out one scene and write its file -> (scenario id, simulated agents, path)."""
+        gen = torch.Generator(device=self.device).manual_seed(self.seed)
+        ro = self.engine.rollout(self.policy, scn, self.sampler, self.rollouts, gen=gen, **self.options)
+        return scn.scenario_id[0], int(scn.agents.sim_mask.sum()), write_rollout_npz(path, scn, ro.traj, self.label)
+
+
+_WORKER: dict[str, RolloutJob] = {}
+
+
+def _init_worker(job: RolloutJob) -> None:
+    torch.set_num_threads(1)
+    job.load()
+    _WORKER["job"] = job
+
+
+def _worker_scene(item: tuple[dict, str]) -> tuple[str, int, Path]:
+    from grbo.data.scenario import Scenario
+
+    arrays, path = item
+    return _WORKER["job"].run_scene(Scenario.from_numpy(arrays), Path(path))
+
+
+def _limited(scenes, limit: int, out: Path):
+    """The first ``limit`` scenes (0: all); a one-file --out takes one scene only."""
+    for i, scn in enumerate(scenes):
+        if limit and i >= limit:
+            return
+        if i == 1 and out.suffix == ".npz":
+            raise ConfigError(f"--out {out} names one file but --data holds several scenes; give a folder")
+        yield scn
+
+
+def _scene_path(out: Path, scn) -> Path:
+    return out if out.suffix == ".npz" else out / f"{scn.scenario_id[0]}.npz"
+
+
+def _report(results, rollouts: int, start: float) -> int:
+    n = 0
+    for scenario_id, agents, path in results:
+        n += 1
+        print(f"rollout: {scenario_id}: {agents} agents x {rollouts} rollouts -> {path} "
+              f"({time.perf_counter() - start:.1f} s)", flush=True)
+    return n
 
 
 def write_rollout_npz(path: Path, scn, traj: torch.Tensor, sampler: str = "") -> Path:

@@ -101,7 +101,7 @@ def grid_radius_neighbors(query_xy: Tensor, key_xy: Tensor, grid: GridIndex, rad
     n = min(max_neighbors, c)
     chunk = max(1, _CHUNK_ELEMENTS // max(1, b * c))
     idx_parts, mask_parts = [], []
-    flat_xy = key_xy.reshape(-1, 2)
+    key_x, key_y = key_xy[..., 0].reshape(-1), key_xy[..., 1].reshape(-1)  # per coordinate: no [.., 2] reductions
     offs = torch.arange(b, device=key_xy.device).view(b, 1, 1) * key_xy.shape[1]
     flat_valid = key_valid.reshape(-1)
     for start in range(0, q, chunk):
@@ -109,8 +109,9 @@ def grid_radius_neighbors(query_xy: Tensor, key_xy: Tensor, grid: GridIndex, rad
         cand = grid_candidates(grid, qs)  # [B, c_q, C]
         has = cand >= 0
         gidx = (cand.clamp(min=0) + offs).flatten()
-        kxy = flat_xy.index_select(0, gidx).reshape(*cand.shape, 2)
-        d2 = (qs.unsqueeze(2) - kxy).square().sum(-1)
+        dx = key_x.index_select(0, gidx).view(cand.shape) - qs[..., 0:1]
+        dy = key_y.index_select(0, gidx).view(cand.shape) - qs[..., 1:2]
+        d2 = dx * dx + dy * dy  # as the full search rounds it (no fused multiply-add)
         bad = ~(has & flat_valid.index_select(0, gidx).reshape(cand.shape)
                 & query_valid[:, start:start + chunk].unsqueeze(2)) | (d2 > radius * radius)
         if exclude_self:
