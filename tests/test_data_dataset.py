@@ -53,6 +53,19 @@ def test_index_and_random_access(shards, tmp_path):
         ds[17]
 
 
+def test_record_sizes_add_up_to_the_shards_and_follow_the_scene_sizes(shards):
+    from grbo.train.data import scene_costs
+
+    d, order = shards
+    ds = ScenarioDataset(str(d / "train.tfrecord-*"))
+    sizes = ds.record_sizes()
+    assert sizes.sum() == sum(os.path.getsize(f) for f in ds.files) and (sizes > 0).all()
+    assert scene_costs(ds) == [float(x) for x in sizes]
+    agents = [float(s.agents.valid.sum()) for s in order]
+    big, small = max(range(17), key=agents.__getitem__), min(range(17), key=agents.__getitem__)
+    assert sizes[big] > 2 * sizes[small]  # the scene with most agent steps is far larger on disk
+
+
 def test_loader_with_workers(shards):
     d, order = shards
     ds = ScenarioDataset(d)

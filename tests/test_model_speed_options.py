@@ -10,8 +10,10 @@ import torch
 from model_fixtures import small_config, synthetic_inputs, tiny_vocab
 
 from grbo.model.attention import GatedAttention, gather_rows
+from grbo.model.config import ModelConfig
 from grbo.model.embed import FourierEmbedding
 from grbo.model.policy import SmartPolicy
+from grbo.tokens.vocab import MotionVocab
 
 
 def test_bf16_autocast_forward_and_backward_run():
@@ -196,3 +198,26 @@ def test_engine_default_reads_verified_tables_and_stays_next_to_exact():
     assert RolloutEngine()._in_precision(trained_1024, None)[0] is trained_1024  # keeps its own tables
     assert torch.equal(runs[0].tokens, runs[1].tokens)
     assert (runs[0].logp - runs[1].logp).abs().max() < 1e-4
+
+
+def test_temporal_edges_use_a_verified_table_and_edges_outside_it_are_exact():
+    torch.manual_seed(0)
+    pol = SmartPolicy(ModelConfig.preset("nano"), MotionVocab.default()).eval()
+    g = torch.Generator().manual_seed(1)
+    e = 20000
+    feat = torch.stack([torch.rand(e, generator=g) * 80, (torch.rand(e, generator=g) * 2 - 1) * math.pi,
+                        (torch.rand(e, generator=g) * 2 - 1) * math.pi,
+                        -torch.randint(1, pol.cfg.span_slots + 1, (e,), generator=g).float()], -1)
+    mask = torch.ones(e, dtype=torch.bool)
+    table = pol._edge_table("t")
+    assert "t" in pol._edge_tables() and "t" not in pol.with_edge_tables(0)._edge_tables()
+    with torch.no_grad():
+        fast = pol._edge_embedding(pol.t_rel_emb, feat, mask, table).rows
+        exact = pol._edge_embedding(pol.t_rel_emb, feat, mask, None).rows
+        built = table.resolve(e)
+    assert built is not None  # nano at init: a table within the tolerance exists
+    outside = feat[:, 0] > 64.0
+    assert 0.1 < outside.float().mean() < 0.3
+    assert torch.allclose(fast[outside], exact[outside], atol=1e-6)  # beyond the table's range: exact
+    err = (fast[~outside] - exact[~outside]).abs().max()
+    assert 0 < err < 1e-2, err  # interpolated (normalised rows: unit scale)

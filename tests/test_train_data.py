@@ -127,3 +127,38 @@ def test_sampler_shards_ranks_without_overlap():
     assert lens == {2}  # ceil(10 / 4) = 3 scenes per rank -> 2 batches each
     seen = [i for p in parts for b in p for i, _ in b]
     assert len(seen) == 12 and set(seen) == set(range(10))  # 2 padded by wrap-around
+
+
+def test_cost_balanced_ranks_cover_the_same_scenes_with_even_loads():
+    costs = [1.0, 9.0, 2.0, 8.0, 3.0, 7.0, 4.0, 6.0, 5.0, 5.0, 10.0, 1.0]
+    plain = [EpochBatchSampler(12, 3, seed=2, rank=r, world_size=2) for r in range(2)]
+    even = [EpochBatchSampler(12, 3, seed=2, rank=r, world_size=2, costs=costs) for r in range(2)]
+    for epoch in range(3):
+        a = [list(p) for p in plain]  # [rank][batch] -> [(scene, epoch)]
+        b = [list(p) for p in even]
+        assert [len(x) for x in b] == [2, 2] and all(len(batch) == 3 for x in b for batch in x)
+        for step in range(2):  # the same scenes in every global step, dealt differently
+            scenes = [sorted(i for r in range(2) for i, _ in x[r][step]) for x in (a, b)]
+            assert scenes[0] == scenes[1]
+            loads = [sum(costs[i] for i, _ in b[r][step]) for r in range(2)]
+            plain_loads = [sum(costs[i] for i, _ in a[r][step]) for r in range(2)]
+            assert max(loads) <= max(plain_loads)
+        assert all(e == epoch for x in b for batch in x for _, e in batch)
+    one = EpochBatchSampler(12, 3, seed=2, costs=costs)  # one process: the plain order
+    assert list(one) == list(EpochBatchSampler(12, 3, seed=2))
+    # greedy deal of one global batch, largest first to the lighter rank: costs 10, 6, 5, 4, 2, 1 ->
+    # {10, 4, 1} = 15 and {6, 5, 2} = 13 (the round-robin split {10, 5, 2} / {6, 4, 1}: 17 / 11)
+    deal = EpochBatchSampler(6, 3, seed=0, shuffle=False, rank=0, world_size=2, costs=[10, 6, 5, 4, 2, 1])
+    other = EpochBatchSampler(6, 3, seed=0, shuffle=False, rank=1, world_size=2, costs=[10, 6, 5, 4, 2, 1])
+    assert sorted(i for i, _ in list(deal)[0]) == [0, 3, 5] and sorted(i for i, _ in list(other)[0]) == [1, 2, 4]
+
+
+def test_scene_costs_grow_with_agents_and_map():
+    from grbo.data.synth import generate
+    from grbo.train.data import scene_costs
+
+    scenes = list(generate(3, 0))
+    costs = scene_costs(scenes)
+    agent_steps = [float(s.agents.valid.sum()) for s in scenes]
+    assert all(c > a > 0 for c, a in zip(costs, agent_steps))
+    assert scene_costs(tuple(scenes)) is None  # unknown sequence types: no balancing

@@ -72,6 +72,16 @@ class ScenarioDataset(Dataset):
     def __len__(self) -> int:
         return len(self.offsets)
 
+    def record_sizes(self) -> np.ndarray:
+        """[N] bytes of each scene's record (framing included), from the index: a size proxy."""
+        sizes = np.zeros(len(self.offsets), dtype=np.int64)
+        for k, path in enumerate(self.files):
+            sel = np.nonzero(self.file_index == k)[0]
+            if sel.size:
+                ends = np.append(self.offsets[sel][1:], os.path.getsize(path))
+                sizes[sel] = ends - self.offsets[sel]
+        return sizes
+
     @property
     def scenario_ids(self) -> list[str] | None:
         """Scenario ids in dataset order (known without parsing only for a cache)."""

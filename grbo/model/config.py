@@ -40,12 +40,13 @@ class ModelConfig:
     hist_drop_prob: float = 0.1  # training only: drop an (agent, slot) from the temporal graph
     use_goal: bool = False  # add an embedding of the agent's goal before the output head
     map_shape_points: int = 11  # points per map segment shape (MapTokens.shape [.., 11, 2])
-    # How the radius-bounded relative Fourier embeddings (map-map, map-agent, agent-agent; not
-    # temporal) are evaluated. AUTO_TABLE (-1, default): each component's MLP (a function of one
+    # How the relative Fourier embeddings of edges (map-map, map-agent, agent-agent; with AUTO_TABLE
+    # also temporal) are evaluated. AUTO_TABLE (-1, default): each component's MLP (a function of one
     # scalar) is tabulated per pass and read by linear interpolation from the smallest table whose
     # measured error is within ``embed.TABLE_TOLERANCE`` (the same function to ~1e-4 of its scale;
-    # gradients flow through the table; exact evaluation where no table is that accurate). 0: exact
-    # per-edge evaluation. N > 0: N-point tables, unchecked (an approximation).
+    # gradients flow through the table; exact evaluation where no table is that accurate, and for
+    # edges outside a table's range). 0: exact per-edge evaluation. N > 0: N-point tables for the
+    # radius-bounded embeddings, unchecked (an approximation).
     edge_table_size: int = AUTO_TABLE
     # Training memory option, on by default: recompute the relative edge embeddings' MLPs in backward
     # instead of storing their intermediates (``grbo.model.recompute``); exact, no effect without grad.

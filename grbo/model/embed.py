@@ -223,6 +223,12 @@ class FourierTable:
         self.vals = vals.reshape(d * s, h)  # component c's grid point i is row c * S + i
         self.offset = torch.arange(d, device=vals.device) * s
 
+    def covers(self, x: Tensor) -> Tensor:
+        """x [E, D] -> [E] bool, rows inside the grid's range in every component (``lookup`` clamps
+        the others to the grid ends: evaluate them exactly)."""
+        xf = x.float()
+        return ((xf >= self.lo) & (xf <= self.hi)).all(-1)
+
     def lookup(self, x: Tensor) -> Tensor:
         """x [E, D] -> sum over components of the interpolated values [E, h].
 

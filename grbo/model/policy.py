@@ -46,6 +46,7 @@ from grbo.model.state import LAYER_MODULES, DecodeCache, Edges, MapEncoding, Tea
 
 NUM_POINT_TYPES, NUM_POLYGON_CLASSES, NUM_LIGHT_CLASSES = 10, 4, 5
 NUM_AGENT_KINDS = 4  # AgentKind incl. OTHER
+TEMPORAL_TABLE_METRES = 64.0  # temporal edges' distance range in a verified table (4 slots at 32 m/s)
 NUM_VOCAB_TYPES = 3
 
 
@@ -200,7 +201,7 @@ class SmartPolicy(nn.Module):
         slots = torch.arange(inp.num_slots, device=x.device)
         t_edges = self._temporal_edges(inp.pose, keep, inp.pose, keep, slots)
         edges = self._edges(inp.pose, inp.valid, t_edges, map_enc, group_size,
-                            {"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")})
+                            self._edge_tables())
         return TeacherContext(x=x, edges=edges, map_enc=map_enc, group_size=group_size)
 
     def context_frozen(self) -> bool:
@@ -228,7 +229,7 @@ class SmartPolicy(nn.Module):
             keep=torch.zeros(n, a, NUM_TOKEN_SLOTS, dtype=torch.bool, device=dev),
             k_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner, dtype=self.dtype) for _ in range(layers)],
             v_t=[inp.pose.new_zeros(n, a, NUM_TOKEN_SLOTS, inner, dtype=self.dtype) for _ in range(layers)],
-            tables={"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")},
+            tables=self._edge_tables(),
             record=[] if record else None)
         # the history is the same for all G rollouts of a scene: decode it once, then copy
         logits = inp.pose.new_zeros(0)
@@ -313,17 +314,30 @@ class SmartPolicy(nn.Module):
         gap = (-offs).to(feat.dtype).expand(feat.shape[:-1]).unsqueeze(-1)
         return src, mask, torch.cat([feat, gap], -1)
 
+    def _edge_tables(self) -> dict[str, FourierTable | VerifiedTable | None]:
+        """The agent edges' tables ("pl2a", "a2a"; "t" for the temporal edges with verified tables)."""
+        out = {"pl2a": self._edge_table("pl2a"), "a2a": self._edge_table("a2a")}
+        if self.cfg.edge_table_size == AUTO_TABLE:
+            out["t"] = self._edge_table("t")
+        return out
+
     def _edge_table(self, name: str) -> FourierTable | VerifiedTable | None:
-        """Lookup table of a radius-bounded edge embedding ("map", "pl2a", "a2a") over its input
-        ranges (distance [0, radius] m, angles [-pi, pi]): a FourierTable of cfg.edge_table_size
-        points, a VerifiedTable (AUTO_TABLE; built or not once the edge count is known), or None
-        for exact evaluation (0)."""
+        """Lookup table of an edge embedding ("map", "pl2a", "a2a", "t") over its input ranges
+        (distance [0, radius] m, angles [-pi, pi]; temporal edges: distance [0, TEMPORAL_TABLE_METRES]
+        and slot gaps -span .. -1, edges outside are embedded exactly): a FourierTable of
+        cfg.edge_table_size points, a VerifiedTable (AUTO_TABLE; built or not once the edge count is
+        known), or None for exact evaluation (0)."""
         c = self.cfg
         if c.edge_table_size == 0:
             return None
-        emb, radius = {"map": (self.map_rel_emb, c.pl2pl_radius), "pl2a": (self.pl2a_rel_emb, c.pl2a_radius),
-                       "a2a": (self.a2a_rel_emb, c.a2a_radius)}[name]
-        lo, hi = [0.0, -math.pi, -math.pi], [radius, math.pi, math.pi]
+        if name == "t":
+            emb = self.t_rel_emb
+            lo = [0.0, -math.pi, -math.pi, -float(c.span_slots)]
+            hi = [TEMPORAL_TABLE_METRES, math.pi, math.pi, -1.0]
+        else:
+            emb, radius = {"map": (self.map_rel_emb, c.pl2pl_radius), "pl2a": (self.pl2a_rel_emb, c.pl2a_radius),
+                           "a2a": (self.a2a_rel_emb, c.a2a_radius)}[name]
+            lo, hi = [0.0, -math.pi, -math.pi], [radius, math.pi, math.pi]
         if c.edge_table_size == AUTO_TABLE:
             return VerifiedTable(emb, lo, hi)
         return emb.tabulate(lo, hi, c.edge_table_size)
@@ -341,7 +355,13 @@ class SmartPolicy(nn.Module):
             real = feat.new_zeros(1, feat.shape[-1])
         if isinstance(table, VerifiedTable):
             table = table.resolve(real.shape[0])
-        rows = embed_edges(emb, real, table, recompute=self.cfg.recompute_edges)
+        inside = None if table is None else table.covers(real)
+        if inside is not None and not bool(inside.all()):  # edges outside the table's range: exact
+            rows = real.new_empty(real.shape[0], emb.hidden_dim, dtype=self.dtype)
+            rows[inside] = embed_edges(emb, real[inside], table, recompute=self.cfg.recompute_edges)
+            rows[~inside] = embed_edges(emb, real[~inside], None, recompute=self.cfg.recompute_edges)
+        else:
+            rows = embed_edges(emb, real, table, recompute=self.cfg.recompute_edges)
         return RelTable(rows, real_edge_positions(mask))
 
     def _edges(self, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor], map_enc: MapEncoding,
@@ -368,7 +388,7 @@ class SmartPolicy(nn.Module):
         a_feat = edge_features(src, a_pose.unsqueeze(-2))
         t_src, t_mask, t_feat = t_edges
         return Edges(valid=valid, t_src=t_src, t_mask=t_mask,
-                     t_rel=self._edge_embedding(self.t_rel_emb, t_feat, t_mask),
+                     t_rel=self._edge_embedding(self.t_rel_emb, t_feat, t_mask, tables.get("t")),
                      m_idx=m_idx, m_mask=m_mask,
                      m_rel=self._edge_embedding(self.pl2a_rel_emb, m_feat, m_mask, tables.get("pl2a")),
                      a_idx=a_idx, a_mask=a_mask,

@@ -165,20 +165,42 @@ def filter_far_from_av(tokens: AgentTokens, scn: Scenario, max_distance: float) 
 # ---- order --------------------------------------------------------------------------------------
 
 
+MAP_POINT_COST = 0.03  # a map point's training cost relative to one valid agent step (rough, CPU)
+
+
+def scene_costs(scenes: Sequence[Scenario]) -> list[float] | None:
+    """A relative training cost per scene, to balance DDP ranks (``EpochBatchSampler``): valid agent
+    steps plus ``MAP_POINT_COST`` per map point for scenes in memory, the encoded size in bytes for a
+    ``ScenarioDataset`` (known from its index without reading a scene); None for other sequences."""
+    if hasattr(scenes, "record_sizes"):
+        return [float(x) for x in scenes.record_sizes()]
+    if not isinstance(scenes, list):
+        return None
+    return [float(s.agents.valid.sum()) + MAP_POINT_COST * float(s.map.point_valid.sum()) for s in scenes]
+
+
 class EpochBatchSampler:
     """Batches of (scene index, epoch) pairs; epoch e's order is a function of (seed, e) only.
 
     Each rank takes every ``world_size``-th entry of the permutation (padded by wrap-around so all
-    ranks have the same number of batches). Each ``iter()`` yields the rest of the current epoch and
-    then moves to the next, so Lightning's one ``iter()`` per epoch walks epochs in order.
+    ranks have the same number of batches). With ``costs`` (a relative training cost per scene,
+    ``scene_costs``) the scenes of each global batch (the ``batch_size x world_size`` consecutive
+    entries that the ranks' batches of one step cover) are instead dealt out so that the ranks'
+    summed costs are as even as a greedy deal makes them: a DDP step waits for its slowest rank, and
+    real scenes differ several-fold in size. Same scenes per step either way. Each ``iter()`` yields
+    the rest of the current epoch and then moves to the next, so Lightning's one ``iter()`` per
+    epoch walks epochs in order.
     """
 
     def __init__(self, num_scenes: int, batch_size: int, *, seed: int, shuffle: bool = True,
-                 rank: int = 0, world_size: int = 1) -> None:
+                 rank: int = 0, world_size: int = 1, costs: Sequence[float] | None = None) -> None:
         if num_scenes < 1:
             raise ValueError("EpochBatchSampler: no scenes")
+        if costs is not None and len(costs) != num_scenes:
+            raise ValueError(f"EpochBatchSampler: {len(costs)} costs for {num_scenes} scenes")
         self.num_scenes, self.batch_size, self.seed, self.shuffle = num_scenes, batch_size, seed, shuffle
         self.rank, self.world_size = rank, world_size
+        self.costs = None if costs is None else [float(c) for c in costs]
         self.per_rank = -(-num_scenes // world_size)
         self.epoch, self.position = 0, 0
 
@@ -199,7 +221,23 @@ class EpochBatchSampler:
             perm = torch.arange(n)
         total = self.per_rank * self.world_size
         perm = torch.cat([perm, perm[: total - n]]) if total > n else perm
-        return perm[self.rank :: self.world_size]
+        if self.costs is None or self.world_size == 1:
+            return perm[self.rank :: self.world_size]
+        step = self.batch_size * self.world_size
+        return torch.cat([self._deal(perm[i:i + step]) for i in range(0, total, step)])
+
+    def _deal(self, scenes: Tensor) -> Tensor:
+        """This rank's share (len / world_size scenes) of one global batch: largest cost first, each
+        to the rank with the least cost so far among those not yet full (ties: lower rank)."""
+        assert self.costs is not None
+        w = self.world_size
+        share = len(scenes) // w
+        load, mine = [0.0] * w, [[] for _ in range(w)]
+        for j in sorted(scenes.tolist(), key=lambda k: (-self.costs[k], k)):
+            r = min((r for r in range(w) if len(mine[r]) < share), key=lambda r: (load[r], r))
+            mine[r].append(j)
+            load[r] += self.costs[j]
+        return torch.tensor(mine[self.rank], dtype=torch.long)
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         epoch, start = self.epoch, self.position
@@ -249,7 +287,8 @@ class SceneDataModule(L.LightningDataModule):
         assert self.train_scenes is not None
         rank, world = (self.trainer.global_rank, self.trainer.world_size) if self.trainer else (0, 1)
         sampler = EpochBatchSampler(len(self.train_scenes), self.cfg.batch_size, seed=self.seed,
-                                    shuffle=self.cfg.shuffle, rank=rank, world_size=world)
+                                    shuffle=self.cfg.shuffle, rank=rank, world_size=world,
+                                    costs=scene_costs(self.train_scenes) if world > 1 else None)
         # After a restore, global_step is the number of optimizer steps already taken.
         sampler.start_at(self.trainer.global_step if self.trainer else 0)
         return self._loader(self.train_scenes, sampler)
