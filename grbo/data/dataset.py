@@ -74,13 +74,11 @@ class ScenarioDataset(Dataset):
 
     def record_sizes(self) -> np.ndarray:
         """[N] bytes of each scene's record (framing included), from the index: a size proxy."""
-        sizes = np.zeros(len(self.offsets), dtype=np.int64)
-        for k, path in enumerate(self.files):
-            sel = np.nonzero(self.file_index == k)[0]
-            if sel.size:
-                ends = np.append(self.offsets[sel][1:], os.path.getsize(path))
-                sizes[sel] = ends - self.offsets[sel]
-        return sizes
+        # a record ends where the next one of its file starts, the file's last one at the file's end
+        ends = np.array([os.path.getsize(f) for f in self.files], dtype=np.int64)[self.file_index]
+        same_file = self.file_index[1:] == self.file_index[:-1]
+        ends[:-1][same_file] = self.offsets[1:][same_file]
+        return ends - self.offsets
 
     @property
     def scenario_ids(self) -> list[str] | None:

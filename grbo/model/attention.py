@@ -249,9 +249,7 @@ class GatedAttention(nn.Module):
             m = torch.addmm(m + fw.rel_value_bias, r_sum, fw.rel_value)  # + Wv (sum_e a_e r_e) + bv
         m = m * nb.has_edge
         gate = torch.sigmoid(torch.addmm(proj[:, inner:2 * inner], m, fw.gate_m))
-        m = m + gate * (proj[:, 2 * inner:3 * inner] - m)
-        x = x + self.post_norm(self.to_out(m))
-        return x + self.ff_post_norm(self.ff(self.ff_pre_norm(x)))
+        return self._output(x, m + gate * (proj[:, 2 * inner:3 * inner] - m))
 
     def _fused_weights(self, has_rel: bool) -> FusedWeights:
         """The projections of the normalised query as one matrix (``FusedWeights``); cached until a
@@ -287,7 +285,11 @@ class GatedAttention(nn.Module):
         """Gated update, output projection and feed-forward block: x, xd (normalised x) [..., h],
         m [..., inner] the aggregated values -> [..., h]."""
         gate = torch.sigmoid(self.to_g(torch.cat([m, xd], -1)))
-        m = m + gate * (self.to_s(xd) - m)
+        return self._output(x, m + gate * (self.to_s(xd) - m))
+
+    def _output(self, x: Tensor, m: Tensor) -> Tensor:
+        """Output projection of the gated values m [..., inner] onto x [..., h], then the
+        feed-forward block -> [..., h]."""
         x = x + self.post_norm(self.to_out(m))
         return x + self.ff_post_norm(self.ff(self.ff_pre_norm(x)))
 

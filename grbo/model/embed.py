@@ -78,8 +78,6 @@ class FourierEmbedding(nn.Module):
         instead of being evaluated (an approximation, see ``ModelConfig.edge_table_size``)."""
         lead = x.shape[:-1]
         flat = x.reshape(-1, self.input_dim)  # [E, D]
-        if table is not None and not categorical and not torch.is_grad_enabled():
-            return self._lookup_rows(flat, table).reshape(*lead, self.hidden_dim)
         cats = [c.expand(*lead, self.hidden_dim).reshape(-1, self.hidden_dim) for c in categorical or ()]
         # chunked over rows: small intermediates stay in cache and are recycled by the allocator
         parts = [self._rows(flat[i:i + _ROW_CHUNK], [c[i:i + _ROW_CHUNK] for c in cats], table)
@@ -87,17 +85,6 @@ class FourierEmbedding(nn.Module):
         if not parts:  # no rows (e.g. no edges at all)
             parts = [self.out(flat.new_zeros(0, self.hidden_dim, dtype=self.w2.dtype))]
         return (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)
-
-    def _lookup_rows(self, x: Tensor, table: FourierTable) -> Tensor:
-        """Inference path of ``forward`` through a table: x [E, D] -> [E, h], the same kernels as
-        ``_rows`` chunk by chunk, each chunk's output written in place into one result (no copies)."""
-        norm, lin = self.out[0], self.out[2]
-        out = x.new_empty(x.shape[0], self.hidden_dim, dtype=lin.weight.dtype)
-        bias = self.b2.sum(0)
-        for i in range(0, x.shape[0], _ROW_CHUNK):
-            hid = F.layer_norm(table.lookup(x[i:i + _ROW_CHUNK]) + bias, (self.hidden_dim,), norm.weight, norm.bias)
-            torch.addmm(lin.bias, hid.relu_(), lin.weight.t(), out=out[i:i + _ROW_CHUNK])
-        return out
 
     def _rows(self, x: Tensor, cats: list[Tensor], table: FourierTable | None) -> Tensor:
         """x [E, D] (one chunk), cats [E, h] each -> [E, h]."""
