@@ -28,8 +28,9 @@ def test_grid_search_finds_the_same_neighbours_as_the_full_search():
     k_valid = torch.rand(b, n, generator=g) > 0.2
     queries = (torch.rand(b, q, 2, generator=g) - 0.5) * 360  # some outside the keys' extent
     q_valid = torch.rand(b, q, generator=g) > 0.1
-    for radius, cap in ((20.0, 64), (10.0, 100), (20.0, 5)):
-        grid = build_grid(keys, k_valid, radius)
+    for radius, cap, lists in ((20.0, 64, True), (10.0, 100, True), (20.0, 5, True), (20.0, 64, False)):
+        grid = build_grid(keys, k_valid, radius, lists=lists)
+        assert grid is not None and grid.lists == lists
         i1, m1 = radius_neighbors(queries, keys, radius, cap, query_valid=q_valid, key_valid=k_valid)
         i2, m2 = grid_radius_neighbors(queries, keys, grid, radius, cap, query_valid=q_valid, key_valid=k_valid)
         assert i1.shape == i2.shape and torch.equal(m1.sum(-1), m2.sum(-1))
@@ -38,6 +39,9 @@ def test_grid_search_finds_the_same_neighbours_as_the_full_search():
         assert torch.equal(i1, i2) and torch.equal(m1, m2)  # ties broken alike: the very same lists
         d2 = _sorted_dists(queries, keys, i2, m2)
         assert float(d2.max()) <= radius
+    # a list holds about 1.4x the keys of a radius disc (+ padding), 3 x 3 buckets about 2.9x
+    lists, buckets = build_grid(keys, k_valid, 20.0), build_grid(keys, k_valid, 20.0, lists=False)
+    assert lists.table.shape[-1] < 9 * buckets.table.shape[-1] / 1.5
     # keys as queries, without themselves
     grid = build_grid(keys, k_valid, 10.0)
     i1, m1 = radius_neighbors(keys, keys, 10.0, 100, query_valid=k_valid, key_valid=k_valid, exclude_self=True)

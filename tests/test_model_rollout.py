@@ -134,3 +134,23 @@ def test_agents_that_cannot_matter_do_not_change_the_rollout():
     assert torch.equal(a.tokens, b.tokens[:, :6])
     torch.testing.assert_close(a.traj, b.traj[:, :6], atol=1e-5, rtol=0)
     assert not b.token_valid[:, 6:].any() and a.token_valid[:, [0, 1, 3, 4, 5]].all()
+
+
+def test_chunked_top_k_equals_torch_topk():
+    """top_k_rows (chunk maxima, then a top-k over the k best chunks) returns topk's values exactly,
+    and columns holding them, for wide rows with -inf entries, repeated values and k up to 64."""
+    from grbo.sampling.base import top_k_rows
+
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(300, 2048, generator=gen) * 4
+    x[:20] = x[:20].round()  # many ties
+    x[20:40, :1900] = float("-inf")
+    x[40, :] = 0.0
+    for k in (1, 5, 32, 48, 64):
+        val, idx = top_k_rows(x, k)
+        ref = x.topk(k, dim=-1).values
+        assert val.shape == (300, k) and torch.equal(val, ref)
+        assert torch.equal(x.gather(1, idx), val)
+        assert int(torch.sort(idx, -1).values.diff(dim=-1).eq(0).sum()) == 0  # distinct columns per row
+    narrow = torch.randn(7, 100, generator=gen)
+    assert torch.equal(top_k_rows(narrow, 48)[1], narrow.topk(48, dim=-1).indices)  # plain topk below 4 chunks

@@ -140,14 +140,14 @@ class IndexedNeighbours:
 class FusedWeights:
     """``GatedAttention``'s projections of the normalised query for ``forward_indexed``: weight
     [3 inner (+ H), h] gives the scaled query, the query part of the gate, the skip value (and the
-    scaled q . bk per head); rel_query [H*h, h] the scaled Wk^T q per head; rel_value [H*h, inner] the
+    scaled q . bk per head); rel_query [H, d, h] Wk per head (applied to the scaled q: q per head is
+    8-16 wide, 8x cheaper than projecting the normalised query); rel_value [H*h, inner] the
     block-diagonal Wv; gate_m [inner, inner] the value part of the gate."""
 
     weight: Tensor
     bias: Tensor
     gate_m: Tensor
     rel_query: Tensor | None = None
-    rel_query_bias: Tensor | None = None
     rel_value: Tensor | None = None
     rel_value_bias: Tensor | None = None
 
@@ -239,9 +239,9 @@ class GatedAttention(nn.Module):
         bias = nb.bias if nb.rel is None else nb.bias + proj[:, 3 * inner:].unsqueeze(-1)
         score = torch.baddbmm(bias, _head_blocks(q).transpose(1, 2), kf.transpose(1, 2))  # [E, H, n]
         if nb.rel is not None:
-            q_rel = F.linear(xd, fw.rel_query, fw.rel_query_bias).view(e, hd, -1)  # [E, H, h] = Wk^T q
+            q_rel = torch.einsum("ehd,hdc->ehc", q, fw.rel_query)  # [E, H, h]: Wk^T q per head
             score = torch.baddbmm(score, q_rel, nb.rel.transpose(1, 2))
-        att = torch.softmax(score, dim=-1).reshape(e * hd, n)
+        att = _softmax_last(score).reshape(e * hd, n)
         m = F.embedding_bag(nb.value_rows, v_table.reshape(-1, d), per_sample_weights=att, mode="sum")
         m = m.view(e, inner)
         if nb.rel is not None:
@@ -274,9 +274,8 @@ class GatedAttention(nn.Module):
             wqh, bqh = wq.view(hd, d, h), bq.view(hd, d)
             ws.append(torch.einsum("hd,hdx->hx", bk, wqh))  # q . bk per head
             bs.append((bk * bqh).sum(-1))
-            rel = dict(rel_query=torch.einsum("hdc,hdx->hcx", wk, wqh).reshape(hd * h, h),
-                       rel_query_bias=torch.einsum("hdc,hd->hc", wk, bqh).reshape(hd * h),
-                       rel_value=torch.block_diag(*[wv[i].t() for i in range(hd)]), rel_value_bias=bv.reshape(inner))
+            rel = dict(rel_query=wk, rel_value=torch.block_diag(*[wv[i].t() for i in range(hd)]),
+                       rel_value_bias=bv.reshape(inner))
         out = FusedWeights(weight=torch.cat(ws), bias=torch.cat(bs), gate_m=g_m.t(), **rel)
         self.__dict__["_fused"] = (key, out)
         return out
@@ -302,6 +301,15 @@ class GatedAttention(nn.Module):
         wk, wv = self.to_k_rel.weight, self.to_v_rel.weight  # [inner, h]
         return ((wk * g).unflatten(0, shape), (wk @ b).unflatten(0, shape),
                 (wv * g).unflatten(0, shape), (wv @ b + self.to_v_rel.bias).unflatten(0, shape))
+
+
+def _softmax_last(x: Tensor) -> Tensor:
+    """softmax over the last axis (inference; x is consumed). On CPUs torch.softmax is slow over a
+    short last axis (< 16: ~3x slower than these three elementwise passes)."""
+    if x.shape[-1] >= 16 or x.device.type != "cpu":
+        return torch.softmax(x, dim=-1)
+    x = x.sub_(x.amax(-1, keepdim=True)).exp_()
+    return x.div_(x.sum(-1, keepdim=True))
 
 
 def _head_blocks(q: Tensor) -> Tensor:

@@ -1,12 +1,14 @@
-"""Uniform-grid bucketing of keys for radius-neighbour search in large scenes.
+"""Uniform-grid candidate lists of keys for radius-neighbour search in large scenes.
 
 A full search compares every query with every key ([Q, N] distances per scene: 3,000 map segments
-per agent per step in a WOMD scene). With keys bucketed into square cells of side >= the radius,
-the keys within the radius of a query all lie in the 3 x 3 cells around the query's cell, so each
-query looks at ``9 * M`` candidates (M = most keys in one cell) instead of N. The result is the
-same set of neighbours as the full search (``attention.radius_neighbors``), nearest first.
+per agent per step in a WOMD scene). The keys are static (map segments), so ``build_grid`` lists
+once, for every square cell of a fine grid (a quarter of the radius wide), the keys within the
+radius of any point of the cell; a query then reads its own cell's list: M candidates (the longest
+list) instead of N, about 1.4 x the disc's share of the keys plus padding (the 3 x 3 cells of side
+radius that a plain bucketing would read hold 2.9 x the disc). The result is the same set of
+neighbours as the full search (``attention.radius_neighbors``), nearest first.
 
-Shapes: B scenes, N keys, Q queries, M keys per cell (padded), C = 9 * M candidates per query.
+Shapes: B scenes, N keys, Q queries, M candidates per cell (padded).
 """
 
 from __future__ import annotations
@@ -18,46 +20,104 @@ from torch import Tensor
 
 from grbo.model.attention import EXCLUDED_KEY, radius_neighbors, tie_broken
 
-MAX_CELLS = 1 << 20  # per scene; a wider key spread falls back to the full search
-_SLACK = 1.001  # cells a hair wider than the radius: float rounding never hides a neighbour
-_CHUNK_ELEMENTS = 1 << 22  # candidate entries per chunk of queries
+MAX_CELLS = 1 << 20  # per scene, at cells of the radius; a wider key spread falls back to the full search
+FINE_CELLS_PER_RADIUS = 4  # candidate-list cells per radius (finer: shorter lists, more cells)
+MAX_TABLE_ENTRIES = 1 << 24  # candidate-list entries of all scenes; above it the cells double in size
+_SLACK = 1.001  # lists reach a hair beyond the radius: float rounding never hides a neighbour
+_CHUNK_ELEMENTS = 1 << 22  # candidate entries per chunk of queries (or of cells while building)
 
 
 @dataclass(frozen=True)
 class GridIndex:
-    """Keys of B scenes bucketed in cells of ``cell`` metres (same cell layout for every scene)."""
+    """Candidate keys of every cell of ``cell`` metres of B scenes (same cell layout for every scene,
+    cell (i, j) spans origin + cell * [i, i + 1) x [j, j + 1))."""
 
     origin: Tensor  # [B, 2] corner of cell (0, 0) per scene, metres
     cell: float
     nx: int
     ny: int
     table: Tensor  # [B, nx * ny + 1, M] int64 key indices per cell, -1 = padding; the last row is empty
+    reach: float  # searches of a radius up to this find all their neighbours
+    lists: bool  # rows are candidate lists (a query reads its cell's row) or a cell's own keys (3 x 3 rows)
 
     def repeat_interleave(self, g: int) -> GridIndex:
         """The grid of B scenes as B*G rows (each scene's grid g times in a row)."""
         if g == 1:
             return self
         return GridIndex(origin=self.origin.repeat_interleave(g, 0), cell=self.cell, nx=self.nx, ny=self.ny,
-                         table=self.table.repeat_interleave(g, 0))
+                         table=self.table.repeat_interleave(g, 0), reach=self.reach, lists=self.lists)
 
 
-def build_grid(key_xy: Tensor, key_valid: Tensor, radius: float) -> GridIndex | None:
-    """Bucket the valid keys [B, N, 2] (mask [B, N]) for searches of radius <= ``radius``.
-    None when there are no valid keys or the grid would exceed ``MAX_CELLS`` cells."""
+def build_grid(key_xy: Tensor, key_valid: Tensor, radius: float, *, lists: bool = True) -> GridIndex | None:
+    """Candidate lists of the valid keys [B, N, 2] (mask [B, N]) for searches of radius <= ``radius``;
+    ``lists=False``: the keys bucketed in cells of the radius (cheaper to build, 2-3x the candidates
+    per query: for a search done once). None when there are no valid keys or the spread would exceed
+    ``MAX_CELLS`` cells of the radius."""
     if not bool(key_valid.any()):
         return None
-    cell = float(radius) * _SLACK
+    reach = float(radius) * _SLACK
     big = torch.finfo(key_xy.dtype).max
     lo = torch.where(key_valid.unsqueeze(-1), key_xy, key_xy.new_tensor(big)).amin(1)  # [B, 2]
     hi = torch.where(key_valid.unsqueeze(-1), key_xy, key_xy.new_tensor(-big)).amax(1)
     lo = torch.where(torch.isfinite(lo) & (lo < big), lo, torch.zeros_like(lo))
-    span = ((hi - lo).clamp(min=0) / cell).floor().long().amax(0) + 1  # [2]
-    nx, ny = int(span[0]), int(span[1])
-    if nx * ny > MAX_CELLS:
+    span = (hi - lo).clamp(min=0).amax(0)  # [2] widest scene, metres
+    if int(((span / reach).floor() + 1).prod()) > MAX_CELLS:
         return None
-    b, n = key_valid.shape
+    if not lists:
+        return _bucket(key_xy, key_valid, lo, reach)
+    cell = reach / FINE_CELLS_PER_RADIUS
+    while True:
+        grid = _candidate_lists(key_xy, key_valid, lo - reach, span + 2 * reach, cell, reach)
+        if grid is not None:
+            return grid
+        cell *= 2
+
+
+def _candidate_lists(key_xy: Tensor, key_valid: Tensor, origin: Tensor, extent: Tensor, cell: float,
+                     reach: float) -> GridIndex | None:
+    """The keys within ``reach`` of each cell's square, for cells of ``cell`` metres from ``origin``
+    [B, 2] over ``extent`` [2] metres; None when the lists would exceed ``MAX_TABLE_ENTRIES``."""
+    b = key_xy.shape[0]
+    nx, ny = (int(v) for v in ((extent / cell).floor().long() + 1).tolist())
     ncell = nx * ny
-    ij = ((key_xy - lo.unsqueeze(1)) / cell).floor().long()
+    # the keys bucketed in coarse cells of side reach + cell: a fine cell's candidates lie in the 3 x 3
+    # coarse cells around its centre (reach + half a diagonal < reach + cell of the centre)
+    coarse = _bucket(key_xy, key_valid, origin, reach + cell)
+    dev = key_xy.device
+    ij = torch.stack(torch.meshgrid(torch.arange(nx, device=dev), torch.arange(ny, device=dev), indexing="ij"), -1)
+    centre = origin.unsqueeze(1) + (ij.reshape(1, ncell, 2).to(key_xy.dtype) + 0.5) * cell  # [B, ncell, 2]
+    key_x, key_y = key_xy[..., 0].reshape(-1), key_xy[..., 1].reshape(-1)
+    offs = torch.arange(b, device=dev).view(b, 1, 1) * key_xy.shape[1]
+    flat_valid = key_valid.reshape(-1)
+    chunk = max(1, _CHUNK_ELEMENTS // max(1, b * 9 * coarse.table.shape[-1]))
+    parts = []
+    for start in range(0, ncell, chunk):
+        c = centre[:, start:start + chunk]
+        cand = grid_candidates(coarse, c)  # [B, c, 9 M']
+        gidx = (cand.clamp(min=0) + offs).flatten()
+        dx = ((key_x.index_select(0, gidx).view(cand.shape) - c[..., 0:1]).abs() - cell / 2).clamp(min=0)
+        dy = ((key_y.index_select(0, gidx).view(cand.shape) - c[..., 1:2]).abs() - cell / 2).clamp(min=0)
+        keep = (cand >= 0) & flat_valid.index_select(0, gidx).view(cand.shape) & (dx * dx + dy * dy <= reach * reach)
+        pos = keep.cumsum(-1)  # 1-based slot of each kept candidate in its cell's list
+        width = max(1, int(pos[..., -1].max()))
+        out = torch.full((*cand.shape[:-1], width + 1), -1, dtype=cand.dtype, device=dev)
+        parts.append(out.scatter_(-1, pos.masked_fill(~keep, 0), cand.masked_fill(~keep, -1))[..., 1:])
+    m = max(p.shape[-1] for p in parts)
+    if b * (ncell + 1) * m > MAX_TABLE_ENTRIES:
+        return None
+    table = torch.full((b, ncell + 1, m), -1, dtype=torch.long, device=dev)
+    table[:, :ncell] = torch.cat([torch.nn.functional.pad(p, (0, m - p.shape[-1]), value=-1) for p in parts], 1)
+    return GridIndex(origin=origin, cell=cell, nx=nx, ny=ny, table=table, reach=reach, lists=True)
+
+
+def _bucket(key_xy: Tensor, key_valid: Tensor, origin: Tensor, cell: float) -> GridIndex:
+    """The valid keys in square cells of ``cell`` metres from ``origin`` [B, 2] (covering every valid
+    key): a GridIndex whose rows hold each cell's own keys (searches of radius <= ``cell``)."""
+    b, n = key_valid.shape
+    ij = ((key_xy - origin.unsqueeze(1)) / cell).floor().long()
+    big = torch.where(key_valid.unsqueeze(-1), ij, torch.zeros_like(ij)).amax((0, 1)) + 1
+    nx, ny = int(big[0]), int(big[1])
+    ncell = nx * ny
     cid = (ij[..., 0].clamp(0, nx - 1) * ny + ij[..., 1].clamp(0, ny - 1)).masked_fill(~key_valid, ncell)
     group = (torch.arange(b, device=cid.device).unsqueeze(1) * (ncell + 1) + cid).flatten()  # [B*N]
     order = torch.argsort(group, stable=True)
@@ -68,25 +128,28 @@ def build_grid(key_xy: Tensor, key_valid: Tensor, radius: float) -> GridIndex | 
     real = cid.flatten()[order] < ncell
     m = max(1, int(rank[real].max()) + 1) if bool(real.any()) else 1
     table = torch.full((b * (ncell + 1), m), -1, dtype=torch.long, device=cid.device)
-    keys = (order % n)[real]
-    table[g_sorted[real], rank[real]] = keys
-    return GridIndex(origin=lo, cell=cell, nx=nx, ny=ny, table=table.reshape(b, ncell + 1, m))
+    table[g_sorted[real], rank[real]] = (order % n)[real]
+    return GridIndex(origin=origin, cell=cell, nx=nx, ny=ny, table=table.reshape(b, ncell + 1, m), reach=cell,
+                     lists=False)
 
 
 def grid_candidates(grid: GridIndex, query_xy: Tensor) -> Tensor:
-    """Candidate keys of each query: query_xy [B, Q, 2] -> [B, Q, C] key indices, -1 = none."""
+    """Candidate keys of each query: query_xy [B, Q, 2] -> [B, Q, C] key indices, -1 = none: its
+    cell's list (C = M), or for buckets the keys of the 3 x 3 cells around its cell (C = 9 M)."""
     b, q = query_xy.shape[:2]
     ij = ((query_xy - grid.origin.unsqueeze(1)) / grid.cell).floor().long()  # [B, Q, 2]
-    d = torch.tensor([-1, 0, 1], device=ij.device)
-    ix = ij[..., 0:1] + d.repeat_interleave(3)  # [B, Q, 9]
-    iy = ij[..., 1:2] + d.repeat(3)
+    if not grid.lists:
+        d = torch.tensor([-1, 0, 1], device=ij.device)
+        ix, iy = ij[..., 0:1] + d.repeat_interleave(3), ij[..., 1:2] + d.repeat(3)  # [B, Q, 9]
+    else:
+        ix, iy = ij[..., 0], ij[..., 1]
     ok = (ix >= 0) & (ix < grid.nx) & (iy >= 0) & (iy < grid.ny)
     ncell = grid.nx * grid.ny
     cid = torch.where(ok, ix * grid.ny + iy, torch.full_like(ix, ncell))  # empty row when outside
     m = grid.table.shape[-1]
     flat = grid.table.reshape(-1, m)
-    offs = torch.arange(b, device=cid.device).view(b, 1, 1) * (ncell + 1)
-    return flat.index_select(0, (cid + offs).flatten()).reshape(b, q, 9 * m)
+    offs = torch.arange(b, device=cid.device).view(b, *([1] * (cid.dim() - 1))) * (ncell + 1)
+    return flat.index_select(0, (cid + offs).flatten()).reshape(b, q, -1)
 
 
 def grid_radius_neighbors(query_xy: Tensor, key_xy: Tensor, grid: GridIndex, radius: float,
@@ -94,10 +157,10 @@ def grid_radius_neighbors(query_xy: Tensor, key_xy: Tensor, grid: GridIndex, rad
                           exclude_self: bool = False) -> tuple[Tensor, Tensor]:
     """``attention.radius_neighbors`` through a ``GridIndex`` of the keys (built with a radius
     >= ``radius``). Same arguments and result: idx, mask [B, Q, n], nearest first, trimmed."""
-    if radius > grid.cell:
-        raise ValueError(f"grid_radius_neighbors: radius {radius} exceeds the grid cell {grid.cell}")
+    if radius > grid.reach:
+        raise ValueError(f"grid_radius_neighbors: radius {radius} exceeds the grid's reach {grid.reach}")
     b, q = query_xy.shape[:2]
-    c = 9 * grid.table.shape[-1]
+    c = grid.table.shape[-1] * (1 if grid.lists else 9)
     n = min(max_neighbors, c)
     chunk = max(1, _CHUNK_ELEMENTS // max(1, b * c))
     idx_parts, mask_parts = [], []
@@ -130,9 +193,9 @@ def grid_radius_neighbors(query_xy: Tensor, key_xy: Tensor, grid: GridIndex, rad
 GRID_MIN_KEYS = 512  # below this many keys per scene the full search is as fast
 
 
-def maybe_grid(key_xy: Tensor, key_valid: Tensor, radius: float) -> GridIndex | None:
-    """A ``GridIndex`` when the scenes have enough keys for it to pay off, else None."""
-    return build_grid(key_xy, key_valid, radius) if key_xy.shape[1] >= GRID_MIN_KEYS else None
+def maybe_grid(key_xy: Tensor, key_valid: Tensor, radius: float, *, lists: bool = False) -> GridIndex | None:
+    """A ``GridIndex`` (``build_grid``) when the scenes have enough keys for it to pay off, else None."""
+    return build_grid(key_xy, key_valid, radius, lists=lists) if key_xy.shape[1] >= GRID_MIN_KEYS else None
 
 
 def search_neighbors(query_xy: Tensor, key_xy: Tensor, radius: float, max_neighbors: int, *,

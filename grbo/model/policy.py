@@ -127,8 +127,10 @@ class SmartPolicy(nn.Module):
         return GatedAttention(c.hidden_dim, c.num_heads, c.head_dim, c.dropout, bipartite=bipartite)
 
     # ---- map encoder ------------------------------------------------------------------------
-    def encode_map(self, inp: PolicyInputs) -> MapEncoding:
-        """Encode the map segments of B scenes once: -> MapEncoding with feat [B, S, h]."""
+    def encode_map(self, inp: PolicyInputs, *, decoding: bool = False) -> MapEncoding:
+        """Encode the map segments of B scenes once: -> MapEncoding with feat [B, S, h]. ``decoding``:
+        the encoding serves incremental decoding (``begin`` / ``step``), whose map-to-agent searches
+        then read per-cell candidate lists (``build_grid``: built once, read at every step)."""
         c = self.cfg
         xy, heading, valid = inp.map_xy, inp.map_heading, inp.map_valid
         shape, cats = inp.map_shape.flatten(-2), (inp.map_point_type, inp.map_polygon, inp.map_light)
@@ -155,7 +157,7 @@ class SmartPolicy(nn.Module):
             k, v = layer.project_source(x)
             x = attend(layer, x, k, v, buckets)
         x = masked_fill_rows(x.reshape(b, s, h), valid)
-        grid = maybe_grid(xy, valid, c.pl2a_radius)
+        grid = maybe_grid(xy, valid, c.pl2a_radius, lists=decoding)
         return MapEncoding(feat=x, pose=pose, valid=valid, kv=self._map_kv(x), grid=grid)
 
     def _indexed(self) -> dict[str, Any]:
@@ -218,7 +220,7 @@ class SmartPolicy(nn.Module):
         The map is encoded once per scene (or taken from ``map_enc``) and shared by its G rows.
         ``record``: keep every decoded slot's inputs and edges for ``recorded_context``.
         """
-        map_enc = map_enc if map_enc is not None else self.encode_map(inp)
+        map_enc = map_enc if map_enc is not None else self.encode_map(inp, decoding=True)
         n, a = inp.num_scenes, inp.num_agents
         inner, dev = self.cfg.inner_dim, inp.pose.device
         layers = self.cfg.num_agent_layers

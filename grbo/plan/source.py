@@ -47,7 +47,7 @@ class EngineSource:
                 and bool(torch.equal(hit[1], light)) and hit[2].pose.shape[1] == inputs.map_xy.shape[1]:
             pose = torch.cat([inputs.map_xy, inputs.map_heading.unsqueeze(-1)], -1)
             return dataclasses.replace(hit[2], pose=pose)
-        enc = self.policy.encode_map(inputs)
+        enc = self.policy.encode_map(inputs, decoding=True)
         self._cached = (sid, light, enc) if self.cache_map else None
         return enc
 

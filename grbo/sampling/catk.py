@@ -10,7 +10,7 @@ from torch import Tensor
 
 from grbo.errors import ConfigError
 from grbo.geometry import box_corners
-from grbo.sampling.base import StepContext, register, sample_categorical
+from grbo.sampling.base import StepContext, register, sample_categorical, top_k_rows
 
 
 def corner_distance(pose: Tensor, target: Tensor, box: Tensor) -> Tensor:
@@ -30,7 +30,7 @@ def closest_among_top_k(logits: Tensor, ctx: StepContext, gen: torch.Generator |
         raise ConfigError(f"catk: k={k} must be >= 1")
     if not temperature > 0:
         raise ConfigError(f"catk: temperature={temperature} must be > 0")
-    val, idx = logits.topk(min(k, logits.shape[-1]), dim=-1)  # [N, k]
+    val, idx = top_k_rows(logits, k)  # [N, k]
     pick = sample_categorical(val / temperature, gen)
     if ctx.target is not None:
         dist = corner_distance(ctx.candidate_end_poses(idx), ctx.target, ctx.box)

@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from grbo.errors import ConfigError
-from grbo.sampling.base import StepContext, register, sample_categorical
+from grbo.sampling.base import StepContext, register, sample_categorical, top_k_rows
 
 
 def _check_temperature(temperature: float) -> None:
@@ -36,7 +36,7 @@ def top_k(logits: Tensor, ctx: StepContext | None = None, gen: torch.Generator |
     _check_temperature(temperature)
     if k < 1:
         raise ConfigError(f"top_k: k={k} must be >= 1")
-    val, idx = logits.topk(min(k, logits.shape[-1]), dim=-1)
+    val, idx = top_k_rows(logits, k)
     pick = sample_categorical(val / temperature, gen)
     return idx.gather(-1, pick.unsqueeze(-1)).squeeze(-1)
 

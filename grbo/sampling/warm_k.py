@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from grbo.errors import ConfigError
-from grbo.sampling.base import StepContext, register, sample_categorical
+from grbo.sampling.base import StepContext, register, sample_categorical, top_k_rows
 from grbo.sampling.catk import corner_distance
 
 DEFAULT_T_WARM = 2
@@ -37,7 +37,7 @@ def warm_k(logits: Tensor, ctx: StepContext, gen: torch.Generator | None = None,
         raise ConfigError(f"warm_k: t_warm={t_warm} must be >= 0")
     if not temperature > 0:
         raise ConfigError(f"warm_k: temperature={temperature} must be > 0")
-    val, idx = logits.topk(min(k, logits.shape[-1]), dim=-1)  # [N, k]
+    val, idx = top_k_rows(logits, k)  # [N, k]
     pick = sample_categorical(val / temperature, gen)  # the draw of top_k, same RNG use
     if ctx.step < t_warm and ctx.target is not None:
         has = ctx.target_valid if ctx.target_valid is not None else torch.ones_like(pick, dtype=torch.bool)

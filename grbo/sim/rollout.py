@@ -110,7 +110,7 @@ class RolloutEngine:
         inputs: prepared policy inputs (default ``policy.prepare(scn)``).
         target: per-step poses for CAT-K / Warm-K samplers: ``"log"`` (the logged pose at each
         token end) or a scene-frame tensor [B*G, A, 16, 3] with ``target_valid`` [B*G, A, 16].
-        map_enc: a cached ``policy.encode_map(inputs)`` of the same scenes.
+        map_enc: a cached ``policy.encode_map(inputs, decoding=True)`` of the same scenes.
         """
         if group_size < 1:
             raise ValueError(f"group_size={group_size}: must be >= 1")
