@@ -109,3 +109,23 @@ def test_grbo_rollout_workers_write_the_same_files_as_one_process(tmp_path):
     assert main([*base, "--out", str(tmp_path / "x"), "--workers", "0"]) == 2
     bad = [a if a != str(ckpt) else str(tmp_path / "nope.pt") for a in base]
     assert main([*bad, "--out", str(tmp_path / "x"), "--workers", "2"]) == 2  # fails before any worker starts
+
+
+def test_rollout_workers_get_each_windows_largest_scenes_first():
+    from types import SimpleNamespace
+
+    from grbo.cli.cmd_rollout import largest_first
+
+    sizes = [3, 9, 1, 7, 5, 2, 8]
+    scenes = [SimpleNamespace(agents=SimpleNamespace(sim_mask=torch.ones(1, n, dtype=torch.bool)), n=n) for n in sizes]
+    pulled = []
+
+    def stream():
+        for s in scenes:
+            pulled.append(s.n)
+            yield s
+
+    gen = largest_first(stream(), 3)
+    first = [next(gen).n for _ in range(3)]
+    assert first == [9, 3, 1] and pulled == [3, 9, 1]  # holds one window, not the whole stream
+    assert [s.n for s in gen] == [7, 5, 2, 8]

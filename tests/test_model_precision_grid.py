@@ -63,6 +63,22 @@ def test_equal_distances_are_broken_by_key_index_in_both_searches():
     assert full[0][0, 0].tolist() == grid[0][0, 0].tolist() == list(range(0, 70, 7))  # x = 0: lowest ids
 
 
+def test_oversized_candidate_lists_fall_back_to_coarser_cells_then_buckets(monkeypatch):
+    g = torch.Generator().manual_seed(1)
+    keys = (torch.rand(1, 2000, 2, generator=g) - 0.5) * 200
+    queries = (torch.rand(1, 300, 2, generator=g) - 0.5) * 240
+    ok_k, ok_q = torch.ones(1, 2000, dtype=torch.bool), torch.ones(1, 300, dtype=torch.bool)
+    full = radius_neighbors(queries, keys, 20.0, 64, query_valid=ok_q, key_valid=ok_k)
+    fine = build_grid(keys, ok_k, 20.0)
+    entries = fine.table.numel()
+    for limit, lists in ((entries - 1, True), (1000, False)):  # coarser lists, then 3 x 3 buckets
+        monkeypatch.setattr(grid_mod, "MAX_TABLE_ENTRIES", limit)
+        grid = build_grid(keys, ok_k, 20.0)
+        assert grid.lists == lists and (not lists or grid.cell > fine.cell)
+        got = grid_radius_neighbors(queries, keys, grid, 20.0, 64, query_valid=ok_q, key_valid=ok_k)
+        assert torch.equal(got[0], full[0]) and torch.equal(got[1], full[1])
+
+
 def test_grid_handles_degenerate_key_sets():
     keys = torch.zeros(1, 600, 2)
     assert build_grid(keys, torch.zeros(1, 600, dtype=torch.bool), 20.0) is None  # no valid key

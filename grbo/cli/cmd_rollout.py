@@ -91,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
         load_policy(job.checkpoint, "cpu")  # a bad checkpoint fails here, not in every worker's start
         ctx = mp.get_context("spawn")
         with ctx.Pool(args.workers, initializer=_init_worker, initargs=(job,)) as pool:
-            jobs = ((scn.to("cpu").to_numpy(), str(_scene_path(out, scn))) for scn in scenes)
+            jobs = ((scn.to("cpu").to_numpy(), str(_scene_path(out, scn)))
+                    for scn in largest_first(scenes, LOOKAHEAD_PER_WORKER * args.workers))
             written = _report(pool.imap(_worker_scene, jobs), args.rollouts, start)
             pool.close()
             pool.join()
@@ -144,6 +145,22 @@ def _worker_scene(item: tuple[dict, str]) -> tuple[str, int, Path]:
 
     arrays, path = item
     return _WORKER["job"].run_scene(Scenario.from_numpy(arrays), Path(path))
+
+
+LOOKAHEAD_PER_WORKER = 16  # scenes read ahead per worker process to hand out the largest first
+
+
+def largest_first(scenes, window: int):
+    """The scenes in windows of ``window``, each window's largest (most simulated agents) first, so
+    that the last scenes handed to the workers are small ones and no worker finishes long after the
+    others (a stream of scenes stays a stream: at most ``window`` are held)."""
+    buf: list = []
+    for scn in scenes:
+        buf.append(scn)
+        if len(buf) == window:
+            yield from sorted(buf, key=lambda s: -int(s.agents.sim_mask.sum()))
+            buf = []
+    yield from sorted(buf, key=lambda s: -int(s.agents.sim_mask.sum()))
 
 
 def _limited(scenes, limit: int, out: Path):

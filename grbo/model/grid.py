@@ -4,7 +4,7 @@ A full search compares every query with every key ([Q, N] distances per scene: 3
 per agent per step in a WOMD scene). The keys are static (map segments), so ``build_grid`` lists
 once, for every square cell of a fine grid (a quarter of the radius wide), the keys within the
 radius of any point of the cell; a query then reads its own cell's list: M candidates (the longest
-list) instead of N, about 1.4 x the disc's share of the keys plus padding (the 3 x 3 cells of side
+list) instead of N, about 1.35 x the disc's share of the keys plus padding (the 3 x 3 cells of side
 radius that a plain bucketing would read hold 2.9 x the disc). The result is the same set of
 neighbours as the full search (``attention.radius_neighbors``), nearest first.
 
@@ -13,6 +13,7 @@ Shapes: B scenes, N keys, Q queries, M candidates per cell (padded).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -22,9 +23,10 @@ from grbo.model.attention import EXCLUDED_KEY, radius_neighbors, tie_broken
 
 MAX_CELLS = 1 << 20  # per scene, at cells of the radius; a wider key spread falls back to the full search
 FINE_CELLS_PER_RADIUS = 4  # candidate-list cells per radius (finer: shorter lists, more cells)
-MAX_TABLE_ENTRIES = 1 << 24  # candidate-list entries of all scenes; above it the cells double in size
+MAX_TABLE_ENTRIES = 1 << 24  # candidate-list entries of all scenes; above it cells twice as wide (up to the
+# radius), then the plain 3 x 3 buckets
 _SLACK = 1.001  # lists reach a hair beyond the radius: float rounding never hides a neighbour
-_CHUNK_ELEMENTS = 1 << 22  # candidate entries per chunk of queries (or of cells while building)
+_CHUNK_ELEMENTS = 1 << 22  # candidate entries per chunk of queries (key x cell pairs while building lists)
 
 
 @dataclass(frozen=True)
@@ -66,48 +68,60 @@ def build_grid(key_xy: Tensor, key_valid: Tensor, radius: float, *, lists: bool 
     if not lists:
         return _bucket(key_xy, key_valid, lo, reach)
     cell = reach / FINE_CELLS_PER_RADIUS
-    while True:
+    while cell <= reach:  # coarser cells (longer lists, fewer cells) while the lists are too big
         grid = _candidate_lists(key_xy, key_valid, lo - reach, span + 2 * reach, cell, reach)
         if grid is not None:
             return grid
         cell *= 2
+    return _bucket(key_xy, key_valid, lo, reach)
 
 
 def _candidate_lists(key_xy: Tensor, key_valid: Tensor, origin: Tensor, extent: Tensor, cell: float,
                      reach: float) -> GridIndex | None:
     """The keys within ``reach`` of each cell's square, for cells of ``cell`` metres from ``origin``
-    [B, 2] over ``extent`` [2] metres; None when the lists would exceed ``MAX_TABLE_ENTRIES``."""
-    b = key_xy.shape[0]
+    [B, 2] over ``extent`` [2] metres; None when the lists would exceed ``MAX_TABLE_ENTRIES``. Built
+    from the keys' side: each valid key against the (2K + 1)^2 cells around its own (K cells span the
+    reach), chunked over keys."""
+    b, n = key_valid.shape
     nx, ny = (int(v) for v in ((extent / cell).floor().long() + 1).tolist())
     ncell = nx * ny
-    # the keys bucketed in coarse cells of side reach + cell: a fine cell's candidates lie in the 3 x 3
-    # coarse cells around its centre (reach + half a diagonal < reach + cell of the centre)
-    coarse = _bucket(key_xy, key_valid, origin, reach + cell)
-    dev = key_xy.device
-    ij = torch.stack(torch.meshgrid(torch.arange(nx, device=dev), torch.arange(ny, device=dev), indexing="ij"), -1)
-    centre = origin.unsqueeze(1) + (ij.reshape(1, ncell, 2).to(key_xy.dtype) + 0.5) * cell  # [B, ncell, 2]
-    key_x, key_y = key_xy[..., 0].reshape(-1), key_xy[..., 1].reshape(-1)
-    offs = torch.arange(b, device=dev).view(b, 1, 1) * key_xy.shape[1]
-    flat_valid = key_valid.reshape(-1)
-    chunk = max(1, _CHUNK_ELEMENTS // max(1, b * 9 * coarse.table.shape[-1]))
-    parts = []
-    for start in range(0, ncell, chunk):
-        c = centre[:, start:start + chunk]
-        cand = grid_candidates(coarse, c)  # [B, c, 9 M']
-        gidx = (cand.clamp(min=0) + offs).flatten()
-        dx = ((key_x.index_select(0, gidx).view(cand.shape) - c[..., 0:1]).abs() - cell / 2).clamp(min=0)
-        dy = ((key_y.index_select(0, gidx).view(cand.shape) - c[..., 1:2]).abs() - cell / 2).clamp(min=0)
-        keep = (cand >= 0) & flat_valid.index_select(0, gidx).view(cand.shape) & (dx * dx + dy * dy <= reach * reach)
-        pos = keep.cumsum(-1)  # 1-based slot of each kept candidate in its cell's list
-        width = max(1, int(pos[..., -1].max()))
-        out = torch.full((*cand.shape[:-1], width + 1), -1, dtype=cand.dtype, device=dev)
-        parts.append(out.scatter_(-1, pos.masked_fill(~keep, 0), cand.masked_fill(~keep, -1))[..., 1:])
-    m = max(p.shape[-1] for p in parts)
-    if b * (ncell + 1) * m > MAX_TABLE_ENTRIES:
+    k = int(math.ceil(reach / cell))
+    d = torch.arange(-k, k + 1, device=key_xy.device)
+    dx, dy = d.repeat_interleave(2 * k + 1), d.repeat(2 * k + 1)  # [(2K+1)^2] cell offsets
+    rows = torch.nonzero(key_valid.reshape(-1)).squeeze(1)  # flat (scene, key) rows of the valid keys
+    groups, keys = [], []
+    for part in rows.split(max(1, _CHUNK_ELEMENTS // dx.numel())):
+        scene = part // n
+        rel = key_xy.reshape(-1, 2)[part] - origin[scene]  # [P, 2] metres from the scene's cell (0, 0)
+        ix, iy = (rel / cell).floor().long().unbind(-1)
+        cx, cy = ix.unsqueeze(1) + dx, iy.unsqueeze(1) + dy  # [P, (2K+1)^2] candidate cells
+        # distance from the key to each candidate cell's square, per axis (0 inside the cell's span)
+        gx = (cx * cell - rel[:, :1]).clamp(min=0) + (rel[:, :1] - (cx + 1) * cell).clamp(min=0)
+        gy = (cy * cell - rel[:, 1:]).clamp(min=0) + (rel[:, 1:] - (cy + 1) * cell).clamp(min=0)
+        keep = (gx * gx + gy * gy <= reach * reach) & (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
+        groups.append((scene.unsqueeze(1) * (ncell + 1) + cx * ny + cy)[keep])
+        keys.append((part % n).unsqueeze(1).expand_as(keep)[keep])
+    table = _group_table(torch.cat(groups), torch.cat(keys), b * (ncell + 1), limit=MAX_TABLE_ENTRIES)
+    if table is None:
         return None
-    table = torch.full((b, ncell + 1, m), -1, dtype=torch.long, device=dev)
-    table[:, :ncell] = torch.cat([torch.nn.functional.pad(p, (0, m - p.shape[-1]), value=-1) for p in parts], 1)
-    return GridIndex(origin=origin, cell=cell, nx=nx, ny=ny, table=table, reach=reach, lists=True)
+    return GridIndex(origin=origin, cell=cell, nx=nx, ny=ny, table=table.view(b, ncell + 1, -1), reach=reach,
+                     lists=True)
+
+
+def _group_table(group: Tensor, value: Tensor, rows: int, limit: int | None = None) -> Tensor | None:
+    """values [P] int64 listed by their group [P] (< rows) -> [rows, M] table, -1 padded, each group's
+    values in their given order (M = the largest group, >= 1); None if rows x M would exceed ``limit``."""
+    order = torch.argsort(group, stable=True)
+    g_sorted = group[order]
+    _, counts = torch.unique_consecutive(g_sorted, return_counts=True)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(g_sorted.numel(), device=group.device) - starts.repeat_interleave(counts)
+    m = max(1, int(rank.max()) + 1) if rank.numel() else 1
+    if limit is not None and rows * m > limit:
+        return None
+    table = torch.full((rows, m), -1, dtype=torch.long, device=group.device)
+    table[g_sorted, rank] = value[order]
+    return table
 
 
 def _bucket(key_xy: Tensor, key_valid: Tensor, origin: Tensor, cell: float) -> GridIndex:
@@ -118,18 +132,12 @@ def _bucket(key_xy: Tensor, key_valid: Tensor, origin: Tensor, cell: float) -> G
     big = torch.where(key_valid.unsqueeze(-1), ij, torch.zeros_like(ij)).amax((0, 1)) + 1
     nx, ny = int(big[0]), int(big[1])
     ncell = nx * ny
-    cid = (ij[..., 0].clamp(0, nx - 1) * ny + ij[..., 1].clamp(0, ny - 1)).masked_fill(~key_valid, ncell)
-    group = (torch.arange(b, device=cid.device).unsqueeze(1) * (ncell + 1) + cid).flatten()  # [B*N]
-    order = torch.argsort(group, stable=True)
-    g_sorted = group[order]
-    _, counts = torch.unique_consecutive(g_sorted, return_counts=True)
-    starts = torch.cumsum(counts, 0) - counts
-    rank = torch.arange(g_sorted.numel(), device=cid.device) - starts.repeat_interleave(counts)
-    real = cid.flatten()[order] < ncell
-    m = max(1, int(rank[real].max()) + 1) if bool(real.any()) else 1
-    table = torch.full((b * (ncell + 1), m), -1, dtype=torch.long, device=cid.device)
-    table[g_sorted[real], rank[real]] = (order % n)[real]
-    return GridIndex(origin=origin, cell=cell, nx=nx, ny=ny, table=table.reshape(b, ncell + 1, m), reach=cell,
+    cid = ij[..., 0].clamp(0, nx - 1) * ny + ij[..., 1].clamp(0, ny - 1)
+    group = (torch.arange(b, device=cid.device).unsqueeze(1) * (ncell + 1) + cid)[key_valid]
+    keys = torch.arange(n, device=cid.device).expand(b, n)[key_valid]
+    table = _group_table(group, keys, b * (ncell + 1))
+    assert table is not None
+    return GridIndex(origin=origin, cell=cell, nx=nx, ny=ny, table=table.view(b, ncell + 1, -1), reach=cell,
                      lists=False)
 
 
