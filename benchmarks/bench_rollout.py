@@ -235,7 +235,7 @@ def workers_compare(out: Path, rounds: int = 2) -> None:
 def _shares(prof: cProfile.Profile, total: float) -> dict[str, float]:
     """Share of CPU time in the main parts of a decoding step."""
     stats = pstats.Stats(prof).stats  # type: ignore[attr-defined]
-    parts = {"fourier_edge_embeddings": ("embed.py", "forward"), "attention_layers": ("attention.py", "forward"),
+    parts = {"fourier_edge_embeddings": ("embed.py", "forward"), "attention_layers": ("packed.py", "attend"),
              "neighbour_search": ("attention.py", "radius_neighbors"),
              "grid_neighbour_search": ("grid.py", "grid_radius_neighbors"), "gathers": ("attention.py", "gather_rows"),
              "sampling": ("top_k.py", "top_k"), "map_encoder": ("policy.py", "encode_map")}

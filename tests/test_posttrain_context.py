@@ -62,8 +62,12 @@ def test_shared_context_scores_equal_fresh_scores_with_equal_gradients():
             fresh = logp
     assert torch.allclose(fresh, logp, atol=1e-5)
     assert set(grads[0]) == set(grads[1]) and len(grads[0]) > 10
+    # equal up to float rounding: the shared map encoding comes from the inference path (rounding
+    # ~1e-6), which can flip a ReLU whose input is ~1e-7 from zero and so move the gradients upstream
+    # of it by ~1e-4-1e-3 relative; a stale or detached context is off by order 1
     for n in grads[0]:
-        assert torch.allclose(grads[0][n], grads[1][n], atol=1e-5, rtol=1e-4), n
+        err = (grads[0][n] - grads[1][n]).norm() / grads[0][n].norm().clamp(min=1e-12)
+        assert float(err) < 1e-2, (n, float(err))
     # the layers changed, so the policy's scores differ from the reference's: the context is not stale
     assert float((logp - b.logp)[ro.token_valid].abs().max()) > 1e-3
 
