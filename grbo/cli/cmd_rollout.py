@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import io
+import itertools
 import time
 from pathlib import Path
 
@@ -154,13 +155,9 @@ def largest_first(scenes, window: int):
     """The scenes in windows of ``window``, each window's largest (most simulated agents) first, so
     that the last scenes handed to the workers are small ones and no worker finishes long after the
     others (a stream of scenes stays a stream: at most ``window`` are held)."""
-    buf: list = []
-    for scn in scenes:
-        buf.append(scn)
-        if len(buf) == window:
-            yield from sorted(buf, key=lambda s: -int(s.agents.sim_mask.sum()))
-            buf = []
-    yield from sorted(buf, key=lambda s: -int(s.agents.sim_mask.sum()))
+    it = iter(scenes)
+    while buf := list(itertools.islice(it, window)):
+        yield from sorted(buf, key=lambda s: -int(s.agents.sim_mask.sum()))
 
 
 def _limited(scenes, limit: int, out: Path):

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from grbo.geometry import wrap_angle
+from grbo.model.embed import parameter_versions
 
 _CHUNK_ELEMENTS = 1 << 22  # distance entries per chunk of the neighbour search
 
@@ -259,7 +260,7 @@ class GatedAttention(nn.Module):
             assert self.norm_rel is not None and self.to_k_rel is not None and self.to_v_rel is not None
             used += [self.norm_rel.weight, self.norm_rel.bias, self.to_k_rel.weight, self.to_v_rel.weight,
                      self.to_v_rel.bias]
-        key = (has_rel, used[0].dtype, tuple((p.data_ptr(), p._version) for p in used))
+        key = (has_rel, used[0].dtype, parameter_versions(used))
         cached = self.__dict__.get("_fused")
         if cached is not None and cached[0] == key:
             return cached[1]

@@ -4,6 +4,7 @@ Fourier embedding with learnable frequencies, plus the shared weight initialisat
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 import torch
 import torch.nn.functional as F
@@ -17,6 +18,12 @@ MLP_EMBED_WIDTH = 128  # first hidden width of MLPEmbedding, fixed even when h =
 # spread of the exact ones (float32 rounding alone: ~3e-6), see docs/model.md
 TABLE_TOLERANCE = 1e-4
 MIN_TABLE_SIZE, MAX_TABLE_SIZE = 1024, 1 << 17
+
+
+def parameter_versions(params: Iterable[Tensor]) -> tuple[tuple[int, int], ...]:
+    """(storage, in-place version) of each tensor: a cache key that changes when any of them is
+    replaced or updated in place (an optimiser step, ``load_state_dict``)."""
+    return tuple((p.data_ptr(), p._version) for p in params)
 
 
 class MLPEmbedding(nn.Sequential):
@@ -145,7 +152,7 @@ class FourierEmbedding(nn.Module):
         cacheable = not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
         key = None
         if cacheable:
-            key = (tuple(lo), tuple(hi), tol, max_size, tuple((p.data_ptr(), p._version) for p in self.parameters()))
+            key = (tuple(lo), tuple(hi), tol, max_size, parameter_versions(self.parameters()))
             cached = self.__dict__.get("_verified")
             if cached is not None and cached[0] == key:
                 return cached[1]
