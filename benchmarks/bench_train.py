@@ -1,7 +1,8 @@
-"""Pre-training throughput (scenes/s) and peak memory for SMART-nano and -mini on 4-scene batches.
+"""Pre-training throughput (scenes/s) and peak memory for SMART-nano, -mini (and -tiny) on 4-scene batches.
 
     .venv/bin/python benchmarks/bench_train.py --out benchmarks/results [--models nano mini]
         [--steps 4] [--warmup 2] [--threads 2] [--data real|synth] [--precision fp32 bf16] [--ddp N]
+        [--compare-set model.recompute_attention=true]
 
 Each model trains in its own subprocess (so peak RSS is that model's alone) through the real path:
 ``grbo.train.loop.run_pretrain`` (Lightning loop, data loading, tokenization, forward, backward,
@@ -35,6 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data" / "womd"
 CATK_NANO = {"scenes_per_s": 0.5, "peak_gb": 6.7}
 CATK_TINY = {"scenes_per_s": 0.07, "peak_gb": 18.8}
+CATK = {"nano": CATK_NANO, "tiny": CATK_TINY}
 
 
 def _vocab(data: str, work: Path) -> tuple[Path, list[str]]:
@@ -115,6 +117,9 @@ def main() -> None:
     p.add_argument("--malloc-mmap-threshold", type=int, default=0,
                    help="bytes; glibc MALLOC_MMAP_THRESHOLD_ for the workers (0: glibc's dynamic default)")
     p.add_argument("--ddp", type=int, default=1, help="DDP processes on the CPU sharing each 4-scene batch")
+    p.add_argument("--compare-set", nargs="*", default=[],
+                   help="run every model a second time with these key=value overrides added, side by side "
+                   "(e.g. model.recompute_attention=true)")
     p.add_argument("--baseline", action="store_true",
                    help="also run nano fp32 with model.recompute_edges=false and the glibc default allocator")
     args = p.parse_args()
@@ -127,8 +132,12 @@ def main() -> None:
         raise SystemExit(f"--ddp {args.ddp}: must divide the 4-scene batch")
     ddp = [f"trainer.devices={args.ddp}", "trainer.strategy=ddp", "trainer.accelerator=cpu",
            f"data.batch_size={4 // args.ddp}"] if args.ddp > 1 else []
-    runs = [(m, prec, [*ddp, *args.set], args.malloc_mmap_threshold, "current" if args.ddp == 1 else f"ddp x{args.ddp}")
-            for m in args.models for prec in args.precision]
+    name = "current" if args.ddp == 1 else f"ddp x{args.ddp}"
+    variants = [([], name)]
+    if args.compare_set:
+        variants.append((args.compare_set, f"{name} + {' '.join(args.compare_set)}"))
+    runs = [(m, prec, [*ddp, *args.set, *extra], args.malloc_mmap_threshold, label)
+            for m in args.models for prec in args.precision for extra, label in variants]
     if args.baseline:  # the previous training path, side by side: edge intermediates stored, glibc default
         runs.insert(0, ("nano", "fp32", [*args.set, "model.recompute_edges=false"], 0, "baseline"))
     results = []
@@ -167,32 +176,36 @@ def write(out: Path, results: list[dict], args: argparse.Namespace) -> None:
     from grbo.fsutil import atomic_write_json, atomic_write_text
 
     for r in results:
-        r["vs_catk_nano"] = {"speedup": r["scenes_per_s"] / CATK_NANO["scenes_per_s"],
-                             "memory_ratio": r["peak_rss_gb"] / CATK_NANO["peak_gb"]}
+        ref = CATK.get(r["model"])
+        r["vs_catk"] = None if ref is None else {"speedup": r["scenes_per_s"] / ref["scenes_per_s"],
+                                                 "memory_ratio": r["peak_rss_gb"] / ref["peak_gb"]}
     summary = {"benchmark": "pretrain throughput", "batch_scenes": 4, "data": args.data,
                "steps": args.steps, "warmup": args.warmup, "overrides": args.set,
                "machine": platform.processor() or platform.machine(),
                "catk_reference_cpu": {"nano": CATK_NANO, "tiny": CATK_TINY},
-               "target": "nano: speedup >= 3 and memory_ratio <= 1/3", "results": results}
+               "target": "speedup >= 3 and memory_ratio <= 1/3 against CAT-K of the same size",
+               "results": results}
     atomic_write_json(out / "bench_train.json", summary)
     lines = ["# Pre-training throughput (4-scene batches)", "",
              f"data: {args.data}; {args.steps} timed steps after {args.warmup} warm-up (median); "
              f"threads {args.threads}; overrides {args.set or 'none'}", "",
              "| model | variant | precision | device | scenes/s | peak RSS (GB) | peak GPU (GB) | "
-             "load avg (start-end) | vs CAT-K nano: speed, memory |", "|---|---|---|---|---|---|---|---|---|"]
+             "load avg (start-end) | vs CAT-K of its size: speed, memory |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        v = r["vs_catk_nano"]
+        v = r["vs_catk"]
+        versus = "no reference" if v is None else f"{v['speedup']:.2f}x, {v['memory_ratio']:.2f}x"
         lines.append(f"| {r['model']} | {r.get('variant', 'current')} | {r['precision']} | "
                      f"{r.get('gpu', r['device'])} | {r['scenes_per_s']:.3f} | "
                      f"{r['peak_rss_gb']:.2f} | {r.get('peak_gpu_gb', float('nan')):.2f} | "
                      f"{r.get('load_average_1min_start', float('nan')):.1f}-"
                      f"{r.get('load_average_1min_end', float('nan')):.1f} | "
-                     f"{v['speedup']:.2f}x, {v['memory_ratio']:.2f}x |")
-    lines += ["", f"CAT-K reference (same CPU, nano, fp32): {CATK_NANO['scenes_per_s']} scenes/s, "
-              f"{CATK_NANO['peak_gb']} GB peak; target for nano >= 3x throughput at <= 0.33x memory.",
-              "variant current: recompute_edges on (model default), glibc mmap threshold "
+                     f"{versus} |")
+    lines += ["", f"CAT-K reference (same CPU, fp32): nano {CATK_NANO['scenes_per_s']} scenes/s at "
+              f"{CATK_NANO['peak_gb']} GB peak, tiny {CATK_TINY['scenes_per_s']} at {CATK_TINY['peak_gb']} GB; "
+              "target >= 3x throughput at <= 0.33x memory.",
+              "variant current: the model defaults (recompute_edges on), glibc mmap threshold "
               f"{args.malloc_mmap_threshold or 'default (dynamic)'}; baseline: recompute_edges=false, "
-              "glibc default allocator.",
+              "glibc default allocator; a variant named by overrides (--compare-set): current plus them.",
               "The machine has 2 cores shared with other jobs: a load average above the thread count "
               "means the timings are slowed by them."]
     atomic_write_text(out / "bench_train.md", "\n".join(lines) + "\n")

@@ -122,24 +122,44 @@ def test_recompute_matches_on_a_real_scene():
     _assert_same(on, off, inp)
 
 
-def test_attend_recomputed_matches_the_plain_layer_with_dropout():
+def test_forward_gathered_recompute_matches_the_plain_layer_with_dropout():
     from grbo.model.attention import GatedAttention
-    from grbo.model.recompute import attend_recomputed
 
     torch.manual_seed(0)
     layer = GatedAttention(16, 2, 4, 0.3, bipartite=False).train()
-    x = torch.randn(2, 50, 16, requires_grad=True)
-    k, v = torch.randn(2, 50, 8, requires_grad=True), torch.randn(2, 50, 8)
-    idx = torch.randint(0, 50, (2, 50, 7))
-    rel, mask = torch.randn(2, 50, 7, 16), torch.rand(2, 50, 7) > 0.3
+    x = torch.randn(50, 16, requires_grad=True)
+    k, v = torch.randn(60, 8, requires_grad=True), torch.randn(60, 8)
+    idx = torch.randint(0, 60, (50, 7))
+    rel, mask = torch.randn(50, 7, 16), torch.rand(50, 7) > 0.3
     runs = []
     for rc in (False, True):
         layer.zero_grad(set_to_none=True)
         x.grad = k.grad = None
         torch.manual_seed(9)  # same dropout masks
-        out = attend_recomputed(layer, x, k, v, idx, rel, mask, recompute=rc)
+        out = layer.forward_gathered(x, k, v, idx, rel, mask, recompute=rc)
         out.square().sum().backward()
         runs.append((out.detach(), x.grad.clone(), k.grad.clone(), layer.to_q.weight.grad.clone()))
     assert torch.equal(runs[0][0], runs[1][0])
     for g_off, g_on in zip(runs[0][1:], runs[1][1:]):
         assert (g_on - g_off).norm() <= 1e-5 * g_off.norm()
+    # the gathered form is forward over pre-gathered keys and values
+    with torch.no_grad():
+        layer.eval()
+        plain = layer(x, k[idx], v[idx], rel, mask)
+        assert torch.allclose(layer.forward_gathered(x, k, v, idx, rel, mask), plain, atol=1e-6)
+
+
+def test_recompute_attention_same_loss_and_gradients_and_less_memory():
+    import dataclasses
+
+    vocab = tiny_vocab()
+    inp = synthetic_inputs(vocab, num_scenes=1, num_agents=8, num_segments=1500, seed=4, extent=60.0)
+    cfg = small_config()
+    torch.manual_seed(0)
+    on = SmartPolicy(dataclasses.replace(cfg, recompute_attention=True), vocab).train()
+    off = SmartPolicy(cfg, vocab).train()
+    off.load_state_dict(on.state_dict())
+    _assert_same(on, off, inp)  # dropout and history dropping on: the same masks in the recomputation
+    kept_on, kept_off = _saved_bytes(on, inp), _saved_bytes(off, inp)
+    # measured: 0.49 of the default path on this map-heavy scene
+    assert kept_on < 0.75 * kept_off, (kept_on, kept_off)

@@ -51,6 +51,10 @@ def test_resume_with_another_vocabulary_or_model_is_refused(vocab_path, tmp_path
         run_pretrain(cfg, resume=True)
     with pytest.raises(ConfigError, match="no checkpoint at"):
         run_pretrain(make_cfg(vocab_path, tmp_path / "empty", *MICRO), resume=True)
+    # memory options change what training stores, not the model: a resume may switch them
+    res = run_pretrain(make_cfg(vocab_path, out, *MICRO, "model.recompute_attention=true", "trainer.max_steps=2"),
+                       resume=True)
+    assert res.global_step == 2 and math.isfinite(res.metrics["train/loss"])
 
 
 def test_warmup_cosine_schedule_numbers():

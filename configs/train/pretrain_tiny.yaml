@@ -2,6 +2,7 @@
 base: pretrain_nano.yaml
 model:
   preset: tiny
+  # recompute_attention: true   # on a machine short of memory: 7.9 -> 4.2 GB on 4 real scenes, ~0.8x the speed
 data:
   batch_size: 10
   num_workers: 8

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from grbo.geometry import wrap_angle
 from grbo.model.embed import parameter_versions
@@ -198,14 +199,45 @@ class GatedAttention(nn.Module):
         """x [..., h], k, v [..., n, inner], rel [..., n, h] the edges' relative embedding already
         normalised by ``normalize_rel`` (or None), mask [..., n] -> [..., h]."""
         xd = self.norm_dst(x)
-        hd, d = self.num_heads, self.head_dim
         lead, n = x.shape[:-1], k.shape[-2]
-        q = self.to_q(xd).reshape(-1, hd, d)  # [E, H, d], E queries
-        kf, vf = k.reshape(q.shape[0], n, -1), v.reshape(q.shape[0], n, -1)  # [E, n, inner]
+        q = self.to_q(xd).reshape(-1, self.num_heads * self.head_dim)  # [E, inner], E queries
+        e = q.shape[0]
+        relf = None if rel is None else rel.reshape(e, n, -1)
+        m = self._aggregate(q, k.reshape(e, n, -1), v.reshape(e, n, -1), relf, mask.reshape(e, n))
+        return self._update(x, xd, m.reshape(*lead, -1))
+
+    def forward_gathered(self, x: Tensor, k_table: Tensor, v_table: Tensor, idx: Tensor, rel: Tensor | None,
+                         mask: Tensor, *, recompute: bool = False) -> Tensor:
+        """``forward`` with each query's keys and values read from the tables k_table, v_table
+        [M, inner] by idx [E, n]: x [E, h], rel [E, n, h] or None, mask [E, n] -> [E, h]. With
+        ``recompute`` (and autograd recording) the per-edge part (gathers, scores, attention
+        weights, weighted sums) runs under a non-reentrant checkpoint: its [E, n, ...]
+        intermediates, most of a training step's memory, are rebuilt in backward instead of
+        stored (the RNG state is restored, so attention dropout draws the same mask)."""
+        xd = self.norm_dst(x)
+        q = self.to_q(xd)
+        if recompute and torch.is_grad_enabled():
+            m = checkpoint(self._gather_aggregate, q, k_table, v_table, idx, rel, mask, use_reentrant=False)
+        else:
+            m = self._gather_aggregate(q, k_table, v_table, idx, rel, mask)
+        return self._update(x, xd, m)
+
+    def _gather_aggregate(self, q: Tensor, k_table: Tensor, v_table: Tensor, idx: Tensor, rel: Tensor | None,
+                          mask: Tensor) -> Tensor:
+        shape = (*idx.shape, k_table.shape[-1])
+        flat = idx.reshape(-1)
+        return self._aggregate(q, k_table.index_select(0, flat).view(shape), v_table.index_select(0, flat).view(shape),
+                               rel, mask)
+
+    def _aggregate(self, q: Tensor, kf: Tensor, vf: Tensor, relf: Tensor | None, mask: Tensor) -> Tensor:
+        """Attention-weighted values: q [E, inner], kf, vf [E, n, inner] the gathered keys and values,
+        relf [E, n, h] or None, mask [E, n] -> m [E, inner]."""
+        hd, d = self.num_heads, self.head_dim
+        q = q.reshape(-1, hd, d)  # [E, H, d]
+        n = kf.shape[1]
         score = torch.bmm(kf, _head_blocks(q))  # [E, n, H]: per-head q . k as one matmul
-        if rel is not None:
+        if relf is not None:
             wk, bk, wv, bv = self._rel_weights()
-            relf = rel.reshape(q.shape[0], n, -1)  # [E, n, h]
             # q . (Wk r + bk) = (Wk^T q) . r + q . bk: per query, not per edge
             q_rel = torch.einsum("ehd,hdc->ech", q, wk)  # [E, h, H]
             score = torch.baddbmm(score + (q * bk).sum(-1).unsqueeze(-2), relf, q_rel)
@@ -215,11 +247,11 @@ class GatedAttention(nn.Module):
         att = self.attn_drop(att).transpose(1, 2)  # [E, H, n]
         # per-head weighted sum of values: the diagonal head blocks of att^T V
         m = torch.bmm(att, vf).unflatten(-1, (hd, d)).diagonal(dim1=1, dim2=2).transpose(1, 2)  # [E, H, d]
-        if rel is not None:
+        if relf is not None:
             # sum_e a_e (Wv r_e + bv) = Wv (sum_e a_e r_e) + bv sum_e a_e
             r_sum = torch.bmm(att, relf)  # [E, H, h]
             m = m + torch.einsum("ehc,hdc->ehd", r_sum, wv) + att.sum(-1).unsqueeze(-1) * bv
-        return self._update(x, xd, m.reshape(*lead, hd * d))
+        return m.reshape(q.shape[0], hd * d)
 
     def forward_indexed(self, x: Tensor, k_table: Tensor, v_table: Tensor, nb: IndexedNeighbours) -> Tensor:
         """``forward`` for inference, reading values straight from the key tables: x [E, h], k_table,

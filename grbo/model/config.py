@@ -15,7 +15,10 @@ from typing import Any
 from grbo.constants import AUTO_TABLE, STEPS_PER_TOKEN, is_edge_table_size
 from grbo.errors import ConfigError
 
-__all__ = ["AUTO_TABLE", "PRESETS", "ModelConfig"]
+__all__ = ["AUTO_TABLE", "MEMORY_OPTIONS", "PRESETS", "ModelConfig"]
+
+# fields that change only what training keeps for backward (same values and gradients up to rounding)
+MEMORY_OPTIONS = ("recompute_edges", "recompute_attention")
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,11 @@ class ModelConfig:
     # Training memory option, on by default: recompute the relative edge embeddings' MLPs in backward
     # instead of storing their intermediates (``grbo.model.recompute``); exact, no effect without grad.
     recompute_edges: bool = True
+    # Training memory option, off by default: rebuild each attention layer's per-edge intermediates
+    # (gathered keys and values, scores, attention weights) in backward instead of storing them
+    # (``GatedAttention.forward_gathered``); exact, costs a second pass over the edges. For the larger
+    # models on small machines: tiny on 4-scene real batches 7.9 -> 4.2 GB peak at 0.79x the scenes/s.
+    recompute_attention: bool = False
 
     def __post_init__(self) -> None:
         checks = {

@@ -116,16 +116,16 @@ def _best_cuts(extent: Tensor, max_buckets: int, overhead: int) -> tuple[list[in
     return best
 
 
-def attend(layer: GatedAttention, x: Tensor, k: Tensor, v: Tensor, buckets: list[Bucket]) -> Tensor:
+def attend(layer: GatedAttention, x: Tensor, k: Tensor, v: Tensor, buckets: list[Bucket], *,
+           recompute: bool = False) -> Tensor:
     """One attention layer over packed queries: x [Q, h], key table k, v [M, inner] -> [Q, h]
-    (rows in no bucket are returned unchanged)."""
+    (rows in no bucket are returned unchanged). ``recompute``: under autograd, rebuild each
+    bucket's per-edge intermediates in backward instead of storing them
+    (``GatedAttention.forward_gathered``)."""
     for b in buckets:
         if b.indexed is not None and not torch.is_grad_enabled():
             x = x.index_copy(0, b.rows, layer.forward_indexed(x.index_select(0, b.rows), k, v, b.indexed))
             continue
-        shape = (*b.idx.shape, k.shape[-1])
-        flat = b.idx.reshape(-1)
-        out = layer(x.index_select(0, b.rows), k.index_select(0, flat).view(shape),
-                    v.index_select(0, flat).view(shape), b.rel, b.mask)
+        out = layer.forward_gathered(x.index_select(0, b.rows), k, v, b.idx, b.rel, b.mask, recompute=recompute)
         x = x.index_copy(0, b.rows, out)
     return x

@@ -155,7 +155,7 @@ class SmartPolicy(nn.Module):
         x = x.reshape(b * s, h)
         for layer in self.map_layers:
             k, v = layer.project_source(x)
-            x = attend(layer, x, k, v, buckets)
+            x = attend(layer, x, k, v, buckets, recompute=c.recompute_attention)
         x = masked_fill_rows(x.reshape(b, s, h), valid)
         grid = maybe_grid(xy, valid, c.pl2a_radius, lists=decoding)
         return MapEncoding(feat=x, pose=pose, valid=valid, kv=self._map_kv(x), grid=grid)
@@ -404,14 +404,17 @@ class SmartPolicy(nn.Module):
         r, a, t, h = x.shape
         plans: list[list[Bucket]] = []
         x = x.reshape(-1, h)
+        recompute = self.cfg.recompute_attention
         for i in range(self.cfg.num_agent_layers):
             k, v = temporal_kv(i, x.view(r, a, t, h))
             plans = plans or self._agent_buckets(e, map_enc, r, a, t, k.shape[2], self._indexed())
-            x = attend(self.t_layers[i], x, k.reshape(-1, k.shape[-1]), v.reshape(-1, v.shape[-1]), plans[0])
+            x = attend(self.t_layers[i], x, k.reshape(-1, k.shape[-1]), v.reshape(-1, v.shape[-1]), plans[0],
+                       recompute=recompute)
             km, vm = map_enc.kv[i]
-            x = attend(self.pl2a_layers[i], x, km.reshape(-1, km.shape[-1]), vm.reshape(-1, vm.shape[-1]), plans[1])
+            x = attend(self.pl2a_layers[i], x, km.reshape(-1, km.shape[-1]), vm.reshape(-1, vm.shape[-1]), plans[1],
+                       recompute=recompute)
             k, v = self.a2a_layers[i].project_source(x)
-            x = attend(self.a2a_layers[i], x, k, v, plans[2])
+            x = attend(self.a2a_layers[i], x, k, v, plans[2], recompute=recompute)
         return x.view(r, a, t, h)
 
     @staticmethod

@@ -8,8 +8,9 @@ intermediates were most of the peak memory of a training step. ``embed_edges`` i
 rows in chunks under ``torch.utils.checkpoint`` (non-reentrant): only each chunk's input rows
 [c, D] and the final [E, h] output are kept, and backward re-runs one chunk at a time. The
 forward values are bit-identical to the plain path (same row chunks, same kernels); gradients
-agree to rounding (they are accumulated chunk by chunk). ``attend_recomputed`` does the same for
-a whole attention layer with its neighbour gathers (for the map encoder; not wired in by default).
+agree to rounding (they are accumulated chunk by chunk). The attention layers' own per-edge
+intermediates have the same option (``ModelConfig.recompute_attention``,
+``GatedAttention.forward_gathered``).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from grbo.model.attention import GatedAttention, gather_rows, normalize_rel
+from grbo.model.attention import normalize_rel
 from grbo.model.embed import _ROW_CHUNK, FourierEmbedding, FourierTable
 
 RECOMPUTE_CHUNK_ROWS = 4 * _ROW_CHUNK  # rows per checkpointed chunk (a multiple of the embed chunk)
@@ -51,24 +52,3 @@ def embed_edges(emb: FourierEmbedding, feat: Tensor, table: FourierTable | None 
 def _embed_rows(emb: FourierEmbedding, rows: Tensor, table: FourierTable | None) -> Tensor:
     """One chunk: rows [c, D] -> normalised embedding [c, h]."""
     return normalize_rel(emb(rows, table=table))
-
-
-def attend_recomputed(layer: GatedAttention, x: Tensor, k: Tensor, v: Tensor, idx: Tensor, rel: Tensor | None,
-                      mask: Tensor, *, recompute: bool = False) -> Tensor:
-    """``layer(x, gather_rows(k, idx), gather_rows(v, idx), rel, mask)`` for source keys / values
-    k, v [B, N, inner] gathered by idx [B, Q, n]; x [B, Q, h] -> [B, Q, h].
-
-    With ``recompute`` (and autograd recording) the gathers and the layer run under a
-    non-reentrant checkpoint: the gathered [B, Q, n, inner] keys and values and the layer's
-    attention intermediates are rebuilt in backward instead of stored (the RNG state is
-    restored, so dropout draws the same masks: values and gradients as without). Meant for the
-    map encoder, whose S x 100 neighbourhoods dominate the memory of a training step.
-    """
-    if not (recompute and torch.is_grad_enabled()):
-        return _attend(layer, x, k, v, idx, rel, mask)
-    return checkpoint(_attend, layer, x, k, v, idx, rel, mask, use_reentrant=False)
-
-
-def _attend(layer: GatedAttention, x: Tensor, k: Tensor, v: Tensor, idx: Tensor, rel: Tensor | None,
-            mask: Tensor) -> Tensor:
-    return layer(x, gather_rows(k, idx), gather_rows(v, idx), rel, mask)

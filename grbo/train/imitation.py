@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from grbo.errors import ConfigError, GrboError
+from grbo.model.config import MEMORY_OPTIONS, ModelConfig
 from grbo.model.inputs import build_inputs
 from grbo.model.policy import SmartPolicy
 from grbo.tokens.match import tokenize
@@ -172,7 +173,11 @@ class ImitationModule(L.LightningModule):
                               f"({vocab_fingerprint(self.vocab)})")
         mine = to_dict(self.cfg.model)
         saved = meta["model_config"]
-        diff = sorted(k for k in set(mine) | set(saved) if mine.get(k) != saved.get(k))
+        # memory options change what training stores, not the model: they may differ on resume; keys
+        # added to ModelConfig after the checkpoint was written count with their defaults
+        defaults = to_dict(ModelConfig())
+        diff = sorted(k for k in set(mine) | set(saved)
+                      if k not in MEMORY_OPTIONS and mine.get(k) != saved.get(k, defaults.get(k)))
         if diff:
             k = diff[0]
             raise ConfigError(f"checkpoint model differs from the config: model.{k}="
