@@ -224,6 +224,7 @@ class GatedAttention(nn.Module):
 
     def _gather_aggregate(self, q: Tensor, k_table: Tensor, v_table: Tensor, idx: Tensor, rel: Tensor | None,
                           mask: Tensor) -> Tensor:
+        """Gather each query's keys and values (idx [E, n] rows of the tables), then ``_aggregate``."""
         shape = (*idx.shape, k_table.shape[-1])
         flat = idx.reshape(-1)
         return self._aggregate(q, k_table.index_select(0, flat).view(shape), v_table.index_select(0, flat).view(shape),
