@@ -154,7 +154,7 @@ def test_recompute_attention_same_loss_and_gradients_and_less_memory():
 
     vocab = tiny_vocab()
     inp = synthetic_inputs(vocab, num_scenes=1, num_agents=8, num_segments=1500, seed=4, extent=60.0)
-    cfg = small_config()
+    cfg = dataclasses.replace(small_config(), dropout=0.1)
     torch.manual_seed(0)
     on = SmartPolicy(dataclasses.replace(cfg, recompute_attention=True), vocab).train()
     off = SmartPolicy(cfg, vocab).train()
