@@ -201,8 +201,9 @@ def grid_radius_neighbors(query_xy: Tensor, key_xy: Tensor, grid: GridIndex, rad
 GRID_MIN_KEYS = 512  # below this many keys per scene the full search is as fast
 
 
-def maybe_grid(key_xy: Tensor, key_valid: Tensor, radius: float, *, lists: bool = False) -> GridIndex | None:
-    """A ``GridIndex`` (``build_grid``) when the scenes have enough keys for it to pay off, else None."""
+def maybe_grid(key_xy: Tensor, key_valid: Tensor, radius: float, *, lists: bool) -> GridIndex | None:
+    """A ``GridIndex`` (``build_grid``, candidate lists or plain buckets as ``lists`` says) when the
+    scenes have enough keys for it to pay off, else None."""
     return build_grid(key_xy, key_valid, radius, lists=lists) if key_xy.shape[1] >= GRID_MIN_KEYS else None
 
 

@@ -142,7 +142,7 @@ class SmartPolicy(nn.Module):
         x = (self.map_token_emb(shape.to(self.dtype)) + self.map_point_type_emb(cats[0])
              + self.map_polygon_emb(cats[1]) + self.map_light_emb(cats[2]))
         idx, mask = search_neighbors(xy, xy, c.pl2pl_radius, c.pl2pl_max_neighbors, query_valid=valid,
-                                     key_valid=valid, grid=maybe_grid(xy, valid, c.pl2pl_radius),
+                                     key_valid=valid, grid=maybe_grid(xy, valid, c.pl2pl_radius, lists=False),
                                      exclude_self=True)
         pose = torch.cat([xy, heading.unsqueeze(-1)], -1)
         src = gather_rows(pose, idx)  # [B, S, n, 3]
