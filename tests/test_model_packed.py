@@ -114,3 +114,44 @@ def test_packed_policy_matches_one_padded_group_on_a_real_scene(monkeypatch):
     err = (packed[ok].softmax(-1) - ref[ok].softmax(-1)).abs().max()
     assert err < 1e-5, err
 
+
+
+def test_teacher_forcing_encodes_only_the_map_its_agents_read():
+    """A teacher-forced pass runs the map layers only for the segments its agent slots read (and
+    their map-map receptive field): the same logits and gradients as encoding the whole map."""
+    data = shared_dir() / "data" / "womd"
+    if not data.is_dir():
+        pytest.skip("../shared/data/womd not present")
+    from grbo.data.womd import read_scenarios
+    from grbo.model.attention import flat_key_rows, rows_read
+    from grbo.model.config import ModelConfig
+    from grbo.model.policy import SmartPolicy
+    from grbo.tokens.vocab import MotionVocab
+
+    torch.manual_seed(0)
+    pol = SmartPolicy(ModelConfig.preset("nano", dropout=0.0), MotionVocab.default()).train()
+    inp = pol.prepare(next(iter(read_scenarios(sorted(data.glob("*.tfrecord"))[0]))))
+    frame = pol.map_frame(inp)
+    idx, mask = pol._map_neighbors(inp.pose, inp.valid, frame.pose, frame.valid, frame.grid, 1)
+    need = rows_read(flat_key_rows(idx, frame.valid.shape[1]), mask, frame.valid.numel())
+    share = float(need.sum() / frame.valid.sum())
+    assert share < 0.6, share  # this scene's agents read 0.39 of its 4,152 segments
+
+    def run(full: bool):
+        pol.zero_grad()
+        torch.manual_seed(1)  # the same history dropping
+        logits = pol(inp, map_enc=pol.encode_map(inp) if full else None)
+        (logits[inp.valid].log_softmax(-1)[:, :7].sum()).backward()
+        return logits.detach(), {n: p.grad.clone() for n, p in pol.named_parameters() if p.grad is not None}
+
+    pruned, g_pruned = run(False)
+    full, g_full = run(True)
+    ok = inp.valid
+    err = (pruned[ok].softmax(-1) - full[ok].softmax(-1)).abs().max()
+    assert err < 1e-5, err
+    assert g_pruned.keys() == g_full.keys()
+    for name, g in g_full.items():
+        rel = (g_pruned[name] - g).norm() / g.norm().clamp(min=1e-12)
+        # the map encoder's own gradients to rounding; the rest within 1e-3 (gradients reaching a
+        # component MLP through its edge table sum many small terms: ~2e-4 from rounding alone)
+        assert rel < (1e-4 if name.startswith("map_") else 1e-3), (name, float(rel))

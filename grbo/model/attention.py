@@ -93,6 +93,13 @@ def flat_key_rows(idx: Tensor, n_keys: int) -> Tensor:
     return idx + offset.view(-1, *([1] * (idx.dim() - 1)))
 
 
+def rows_read(idx: Tensor, mask: Tensor, num_rows: int) -> Tensor:
+    """Which of ``num_rows`` key rows some masked neighbour entry reads: idx [..] int64 rows,
+    mask [..] bool (same shape) -> [num_rows] bool."""
+    hits = torch.zeros(num_rows, dtype=torch.int32, device=idx.device)
+    return hits.index_add_(0, idx.reshape(-1), mask.reshape(-1).to(torch.int32)) > 0
+
+
 def edge_features(src: Tensor, dst: Tensor) -> Tensor:
     """``relative_pose_features`` of poses: src [..., 3], dst [..., 3] (broadcastable) -> [..., 3]."""
     return relative_pose_features(src[..., :2], src[..., 2], dst[..., :2], dst[..., 2])

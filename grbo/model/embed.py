@@ -86,9 +86,12 @@ class FourierEmbedding(nn.Module):
         lead = x.shape[:-1]
         flat = x.reshape(-1, self.input_dim)  # [E, D]
         cats = [c.expand(*lead, self.hidden_dim).reshape(-1, self.hidden_dim) for c in categorical or ()]
-        # chunked over rows: small intermediates stay in cache and are recycled by the allocator
-        parts = [self._rows(flat[i:i + _ROW_CHUNK], [c[i:i + _ROW_CHUNK] for c in cats], table)
-                 for i in range(0, flat.shape[0], _ROW_CHUNK)]
+        # chunked over rows: small intermediates stay in cache and are recycled by the allocator;
+        # under autograd a table is read in one piece (the backward of each chunk's lookup would
+        # zero-fill and add a gradient of the whole table: 1.5x slower at 16 chunks)
+        step = _ROW_CHUNK if table is None or not torch.is_grad_enabled() else max(1, flat.shape[0])
+        parts = [self._rows(flat[i:i + step], [c[i:i + step] for c in cats], table)
+                 for i in range(0, flat.shape[0], step)]
         if not parts:  # no rows (e.g. no edges at all)
             parts = [self.out(flat.new_zeros(0, self.hidden_dim, dtype=self.w2.dtype))]
         return (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)

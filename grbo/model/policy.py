@@ -35,6 +35,7 @@ from grbo.model.attention import (
     masked_fill_rows,
     radius_neighbors,
     relative_pose_features,
+    rows_read,
 )
 from grbo.model.config import AUTO_TABLE, ModelConfig
 from grbo.model.embed import FourierEmbedding, FourierTable, MLPEmbedding, MLPLayer, VerifiedTable, init_weights
@@ -42,7 +43,7 @@ from grbo.model.grid import maybe_grid, search_neighbors
 from grbo.model.inputs import PolicyInputs
 from grbo.model.packed import Bucket, RelTable, attend, plan_buckets, real_edge_positions
 from grbo.model.record import StepRecord, context_from_record, expand_record
-from grbo.model.state import LAYER_MODULES, DecodeCache, Edges, MapEncoding, TeacherContext
+from grbo.model.state import LAYER_MODULES, DecodeCache, Edges, MapEncoding, MapFrame, TeacherContext
 
 NUM_POINT_TYPES, NUM_POLYGON_CLASSES, NUM_LIGHT_CLASSES = 10, 4, 5
 NUM_AGENT_KINDS = 4  # AgentKind incl. OTHER
@@ -127,38 +128,61 @@ class SmartPolicy(nn.Module):
         return GatedAttention(c.hidden_dim, c.num_heads, c.head_dim, c.dropout, bipartite=bipartite)
 
     # ---- map encoder ------------------------------------------------------------------------
-    def encode_map(self, inp: PolicyInputs, *, decoding: bool = False) -> MapEncoding:
+    def encode_map(self, inp: PolicyInputs, *, decoding: bool = False, need: Tensor | None = None,
+                   frame: MapFrame | None = None) -> MapEncoding:
         """Encode the map segments of B scenes once: -> MapEncoding with feat [B, S, h]. ``decoding``:
         the encoding serves incremental decoding (``begin`` / ``step``), whose map-to-agent searches
-        then read per-cell candidate lists (``build_grid``: built once, read at every step)."""
+        then read per-cell candidate lists (``build_grid``: built once, read at every step).
+        ``need`` [B, S] bool: the only segments whose features will be read (``segments_read``). The
+        map layers then run for what those depend on and no more: the last layer for ``need``, each
+        earlier one also for the map-map neighbours of the next one's queries; the features of
+        ``need`` are exact, the other segments' come out zero. ``frame``: this ``map_frame``."""
         c = self.cfg
-        xy, heading, valid = inp.map_xy, inp.map_heading, inp.map_valid
-        shape, cats = inp.map_shape.flatten(-2), (inp.map_point_type, inp.map_polygon, inp.map_light)
-        if xy.shape[1] == 0:  # keep one (invalid) segment so that gathers have a key to point at
-            b = xy.shape[0]
-            xy, heading = xy.new_zeros(b, 1, 2), heading.new_zeros(b, 1)
-            shape = shape.new_zeros(b, 1, shape.shape[-1])
-            valid, cats = valid.new_zeros(b, 1), tuple(t.new_zeros(b, 1) for t in cats)
+        frame = frame if frame is not None else self.map_frame(inp, decoding=decoding)
+        xy, valid, (shape, *cats) = frame.pose[..., :2], frame.valid, frame.attrs
         x = (self.map_token_emb(shape.to(self.dtype)) + self.map_point_type_emb(cats[0])
              + self.map_polygon_emb(cats[1]) + self.map_light_emb(cats[2]))
         idx, mask = search_neighbors(xy, xy, c.pl2pl_radius, c.pl2pl_max_neighbors, query_valid=valid,
                                      key_valid=valid, grid=maybe_grid(xy, valid, c.pl2pl_radius, lists=False),
                                      exclude_self=True)
-        pose = torch.cat([xy, heading.unsqueeze(-1)], -1)
-        src = gather_rows(pose, idx)  # [B, S, n, 3]
-        feat = edge_features(src, pose.unsqueeze(2))
-        rel = self._edge_embedding(self.map_rel_emb, feat, mask, self._edge_table("map"))
         b, s, h = x.shape
-        flat_idx = flat_key_rows(idx, s).reshape(b * s, -1)
-        buckets = plan_buckets(torch.arange(b * s, device=idx.device), flat_idx, mask.reshape(b * s, -1),
-                               rel.with_pos(rel.pos.reshape(b * s, -1)), valid, **self._indexed())
+        flat_idx, flat_mask = flat_key_rows(idx, s).reshape(b * s, -1), mask.reshape(b * s, -1)
+        queries = [valid.reshape(-1)] * len(self.map_layers)  # per layer, first to last
+        if need is not None:
+            q = (need & valid).reshape(-1)
+            queries = [q]
+            for _ in range(len(self.map_layers) - 1):
+                q = q | rows_read(flat_idx, flat_mask & q.unsqueeze(1), b * s)
+                queries.insert(0, q)
+            mask = mask & queries[0].view(b, s, 1)  # edges of the first layer's queries only
+            flat_mask = mask.reshape(b * s, -1)
+        src = gather_rows(frame.pose, idx)  # [B, S, n, 3]
+        feat = edge_features(src, frame.pose.unsqueeze(2))
+        rel = self._edge_embedding(self.map_rel_emb, feat, mask, self._edge_table("map"))
+        rel = rel.with_pos(rel.pos.reshape(b * s, -1))
+        rows, plans = torch.arange(b * s, device=idx.device), []
+        for i, qv in enumerate(queries):
+            same = i > 0 and (qv is queries[i - 1] or torch.equal(qv, queries[i - 1]))
+            plans.append(plans[-1] if same else plan_buckets(rows, flat_idx, flat_mask, rel, qv, **self._indexed()))
         x = x.reshape(b * s, h)
-        for layer in self.map_layers:
+        for layer, plan in zip(self.map_layers, plans):
             k, v = layer.project_source(x)
-            x = attend(layer, x, k, v, buckets, recompute=c.recompute_attention)
-        x = masked_fill_rows(x.reshape(b, s, h), valid)
-        grid = maybe_grid(xy, valid, c.pl2a_radius, lists=decoding)
-        return MapEncoding(feat=x, pose=pose, valid=valid, kv=self._map_kv(x), grid=grid)
+            x = attend(layer, x, k, v, plan, recompute=c.recompute_attention)
+        x = masked_fill_rows(x.reshape(b, s, h), valid if need is None else valid & need)
+        return MapEncoding(feat=x, pose=frame.pose, valid=valid, kv=self._map_kv(x), grid=frame.grid)
+
+    def map_frame(self, inp: PolicyInputs, *, decoding: bool = False) -> MapFrame:
+        """The map segments' geometry and attributes, and the grid of the map-to-agent search
+        (``decoding``: per-cell candidate lists, see ``encode_map``), before any feature."""
+        xy, heading, valid = inp.map_xy, inp.map_heading, inp.map_valid
+        attrs = (inp.map_shape.flatten(-2), inp.map_point_type, inp.map_polygon, inp.map_light)
+        if xy.shape[1] == 0:  # keep one (invalid) segment so that gathers have a key to point at
+            b = xy.shape[0]
+            xy, heading, valid = xy.new_zeros(b, 1, 2), heading.new_zeros(b, 1), valid.new_zeros(b, 1)
+            attrs = tuple(t.new_zeros(b, 1, *t.shape[2:]) for t in attrs)
+        pose = torch.cat([xy, heading.unsqueeze(-1)], -1)
+        grid = maybe_grid(xy, valid, self.cfg.pl2a_radius, lists=decoding)
+        return MapFrame(pose=pose, valid=valid, attrs=attrs, grid=grid)
 
     def _indexed(self) -> dict[str, Any]:
         """``plan_buckets`` options of this policy's inference path (head count, compute dtype)."""
@@ -195,15 +219,19 @@ class SmartPolicy(nn.Module):
     def teacher_context(self, inp: PolicyInputs, map_enc: MapEncoding | None = None,
                         group_size: int = 1) -> TeacherContext:
         """Slot inputs, map encoding and edges of a teacher-forced pass over ``inp`` (see ``forward``)."""
-        if map_enc is None:
-            map_enc = self.encode_map(inp if group_size == 1 else inp.every(group_size))
+        map_nb = None
+        if map_enc is None:  # encode only the segments that these agent slots read (and what those need)
+            map_in = inp if group_size == 1 else inp.every(group_size)
+            frame = self.map_frame(map_in)
+            map_nb = self._map_neighbors(inp.pose, inp.valid, frame.pose, frame.valid, frame.grid, group_size)
+            need = rows_read(flat_key_rows(map_nb[0], frame.valid.shape[1]), map_nb[1], frame.valid.numel())
+            map_enc = self.encode_map(map_in, need=need.view_as(frame.valid), frame=frame)
         x = self._slot_input(self.token_table(), inp.ttype.unsqueeze(-1), inp.token, inp.pose,
                              _prev_pose(inp.pose), self._agent_cat(inp))
         keep = self._keep(inp.valid)
         slots = torch.arange(inp.num_slots, device=x.device)
         t_edges = self._temporal_edges(inp.pose, keep, inp.pose, keep, slots)
-        edges = self._edges(inp.pose, inp.valid, t_edges, map_enc, group_size,
-                            self._edge_tables())
+        edges = self._edges(inp.pose, inp.valid, t_edges, map_enc, group_size, self._edge_tables(), map_nb)
         return TeacherContext(x=x, edges=edges, map_enc=map_enc, group_size=group_size)
 
     def context_frozen(self) -> bool:
@@ -366,19 +394,31 @@ class SmartPolicy(nn.Module):
             rows = embed_edges(emb, real, table, recompute=self.cfg.recompute_edges)
         return RelTable(rows, real_edge_positions(mask))
 
+    def _map_neighbors(self, pose: Tensor, valid: Tensor, map_pose: Tensor, map_valid: Tensor, grid: Any,
+                       group_size: int) -> tuple[Tensor, Tensor]:
+        """Map segments of R rows of agent slots (pose [R, A, T, 3], valid [R, A, T], rows of one scene
+        contiguous): the queries of scene b are all its rows' slots, its keys map_pose [b, S, 3]
+        (map_valid [b, S], ``grid`` of the map-to-agent search) -> m_idx, m_mask [b, G*A*T, n]."""
+        c = self.cfg
+        b = valid.shape[0] // group_size
+        return search_neighbors(pose.reshape(b, -1, 3)[..., :2], map_pose[..., :2], c.pl2a_radius,
+                                c.pl2a_max_neighbors, query_valid=valid.reshape(b, -1), key_valid=map_valid,
+                                grid=grid)
+
     def _edges(self, pose: Tensor, valid: Tensor, t_edges: tuple[Tensor, Tensor, Tensor], map_enc: MapEncoding,
-               group_size: int, tables: dict[str, FourierTable | VerifiedTable | None]) -> Edges:
+               group_size: int, tables: dict[str, FourierTable | VerifiedTable | None],
+               map_nb: tuple[Tensor, Tensor] | None = None) -> Edges:
         """Neighbourhoods and relative embeddings of R rows of agent slots: pose [R, A, T, 3],
         valid [R, A, T] (rows of one scene contiguous, R = b * group_size), ``t_edges`` from
-        ``_temporal_edges``; ``tables`` optional "pl2a" / "a2a" edge tables."""
+        ``_temporal_edges``; ``tables`` optional "pl2a" / "a2a" edge tables; ``map_nb`` the
+        ``_map_neighbors`` of these slots when already searched."""
         c = self.cfg
         r, a, t = valid.shape
         b = r // group_size
         # map -> agent: queries of scene b are all its rows' agent slots, keys its map segments
-        q_pose, q_valid = pose.reshape(b, -1, 3), valid.reshape(b, -1)
-        m_idx, m_mask = search_neighbors(q_pose[..., :2], map_enc.pose[..., :2], c.pl2a_radius,
-                                         c.pl2a_max_neighbors, query_valid=q_valid, key_valid=map_enc.valid,
-                                         grid=map_enc.grid)
+        q_pose = pose.reshape(b, -1, 3)
+        m_idx, m_mask = map_nb if map_nb is not None else self._map_neighbors(
+            pose, valid, map_enc.pose, map_enc.valid, map_enc.grid, group_size)
         src = gather_rows(map_enc.pose, m_idx)
         m_feat = edge_features(src, q_pose.unsqueeze(-2))
         # agent <-> agent at the same slot and rollout row

@@ -18,6 +18,16 @@ from grbo.model.grid import GridIndex
 from grbo.model.packed import RelTable
 
 
+@dataclass(frozen=True)
+class MapFrame:
+    """Geometry and attributes of B scenes' map segments, before any feature (``SmartPolicy.map_frame``)."""
+
+    pose: Tensor  # [B, S, 3] segment start and orientation, working frame
+    valid: Tensor  # [B, S]
+    attrs: tuple[Tensor, ...]  # shape [B, S, 2P] float; point type, polygon, light [B, S] int64
+    grid: GridIndex | None  # segments bucketed for the map-to-agent search (large maps)
+
+
 @dataclass
 class MapEncoding:
     """Encoded map of B scenes, reusable across rollouts and calls."""

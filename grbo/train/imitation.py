@@ -22,6 +22,7 @@ import lightning as L
 import numpy as np
 import torch
 
+from grbo.constants import NUM_TOKEN_SLOTS
 from grbo.errors import ConfigError, GrboError
 from grbo.model.config import MEMORY_OPTIONS, ModelConfig
 from grbo.model.inputs import build_inputs
@@ -103,7 +104,8 @@ class ImitationModule(L.LightningModule):
         scn = batch.scene
         vocab = self.vocab.to(scn.device)
         tokens = filter_far_from_av(tokenize(scn, vocab), scn, self.cfg.data.max_av_distance)
-        logits = self.policy(build_inputs(scn, vocab, tokens))
+        # slots 0 .. 16: the output at slot 17 predicts nothing, and slot 17 changes no earlier output
+        logits = self.policy(build_inputs(scn, vocab, tokens).slots(NUM_TOKEN_SLOTS - 1))
         train_mask = batch.train_mask & scn.agents.mask
         return next_token_loss(logits, tokens.token, tokens.valid, train_mask,
                                label_smoothing=self.cfg.optim.label_smoothing)
