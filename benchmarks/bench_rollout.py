@@ -142,10 +142,11 @@ def run_one(num_agents: int, rollouts: int, mode: str, threads: int, precision: 
     return out
 
 
-def run_real(threads: int, precision: str, limit: int = 0, table: int | None = None) -> dict:
+def run_real(threads: int, precision: str, limit: int = 0, table: int | None = None, scores: bool = False) -> dict:
     """32 rollouts x 16 steps of every real scene (``../shared/data/womd``), as CAT-K's reference
     measurement: per-scene wall and CPU seconds, median over the scenes (``table``: the engine's
-    edge lookup tables, -1 = verified, 0 = exact, None = the engine's default)."""
+    edge lookup tables, -1 = verified, 0 = exact, None = the engine's default). ``scores``: also
+    compute log-probs and entropies (off, as ``grbo rollout`` and WOSAC need trajectories only)."""
     import statistics
 
     torch.set_num_threads(threads)
@@ -162,7 +163,7 @@ def run_real(threads: int, precision: str, limit: int = 0, table: int | None = N
     torch.manual_seed(0)
     policy = SmartPolicy(ModelConfig.preset("nano"), MotionVocab.default()).eval()
     kw = {} if table is None else {"edge_table_size": table}
-    engine = RolloutEngine(precision=precision, **kw)
+    engine = RolloutEngine(precision=precision, scores=scores, **kw)
     rows = []
     with torch.no_grad():
         for i, f in enumerate(files):
@@ -173,7 +174,7 @@ def run_real(threads: int, precision: str, limit: int = 0, table: int | None = N
             engine.rollout(policy, scn, "top_k", 32, gen=torch.Generator().manual_seed(0), k=48)
             rows.append({"scene": f.name, "sim_agents": int(scn.agents.sim_mask.sum()),
                          "wall_s": round(time.perf_counter() - wall, 3), "cpu_s": round(time.process_time() - cpu, 3)})
-    return {"threads": threads, "precision": precision, "edge_table": table, "scenes": len(rows),
+    return {"threads": threads, "precision": precision, "edge_table": table, "scores": scores, "scenes": len(rows),
             "median_wall_s": statistics.median(r["wall_s"] for r in rows),
             "median_cpu_s": statistics.median(r["cpu_s"] for r in rows), "per_scene": rows,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}

@@ -53,6 +53,15 @@ def test_a_seed_repeats_a_rollout_exactly():
     assert not torch.equal(a.tokens[0], a.tokens[1])
 
 
+def test_a_rollout_without_scores_samples_the_same_trajectories():
+    pol, inp = _setup()
+    a = RolloutEngine().rollout(pol, None, "top_k", G, inputs=inp, gen=torch.Generator().manual_seed(3), k=10)
+    b = RolloutEngine(scores=False).rollout(pol, None, "top_k", G, inputs=inp, gen=torch.Generator().manual_seed(3),
+                                            k=10)
+    assert torch.equal(a.tokens, b.tokens) and torch.equal(a.traj, b.traj)
+    assert b.logp is None and b.entropy is None and a.logp.abs().sum() > 1.0
+
+
 def test_teacher_forced_rescoring_reproduces_rollout_logp():
     pol, inp = _setup()
     ro = RolloutEngine().rollout(pol, None, "top_k", G, inputs=inp, gen=torch.Generator().manual_seed(3), k=8)

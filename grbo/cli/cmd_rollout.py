@@ -123,7 +123,7 @@ class RolloutJob:
         from grbo.sim.rollout import RolloutEngine
 
         self.policy = load_policy(self.checkpoint, self.device)[0]
-        self.engine = RolloutEngine(precision=self.precision, edge_table_size=self.edge_table)
+        self.engine = RolloutEngine(precision=self.precision, edge_table_size=self.edge_table, scores=False)
 
     def run_scene(self, scn, path: Path) -> tuple[str, int, Path]:
         """Roll out one scene and write its file -> (scenario id, simulated agents, path)."""

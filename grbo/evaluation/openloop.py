@@ -72,7 +72,7 @@ def rollout_scenes(policy: Any, scenes: Iterable[Scenario], *, rollouts: int = W
     ``RolloutEngine``)."""
     from grbo.sim.rollout import RolloutEngine
 
-    engine = RolloutEngine(precision=precision, edge_table_size=edge_table_size)
+    engine = RolloutEngine(precision=precision, edge_table_size=edge_table_size, scores=False)  # trajectories only
     kw = {"k": 48, "temperature": 1.0} if sampler_kw is None else dict(sampler_kw)
     policy.eval()
     for scn in scenes:

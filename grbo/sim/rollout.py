@@ -49,8 +49,8 @@ class Rollout:
     (x, y, heading) in the scene frame unless named ``*_work`` (the policy's working frame)."""
 
     tokens: Tensor  # [B*G, A, 16] int64 sampled token per step (0 where not token_valid)
-    logp: Tensor  # [B*G, A, 16] float32 log-prob of the token under the policy's full softmax
-    entropy: Tensor  # [B*G, A, 16] float32 entropy (nats) of the policy's full softmax
+    logp: Tensor | None  # [B*G, A, 16] float32 log-prob of the token under the policy's full softmax
+    entropy: Tensor | None  # [B*G, A, 16] float32 entropy (nats) of the full softmax (None: ``scores`` off)
     token_valid: Tensor  # [B*G, A, 16] bool, agent simulated (valid at step 10)
     pose: Tensor  # [B*G, A, 16, 3] pose at each token's end (steps 15, 20, ..., 90)
     traj: Tensor  # [B*G, A, 80, 3] 10 Hz poses at steps 11 .. 90
@@ -71,6 +71,9 @@ class RolloutEngine:
     with_grad: build the autograd graph through the rollout (default off: RL trainers re-score
     the sampled tokens teacher-forced). keep_logits: also return every step's logits.
     The policy's train/eval mode is the caller's choice (evaluate in eval mode).
+    scores: compute ``logp`` and ``entropy`` (default); off (None in the Rollout) for pure simulation
+    such as WOSAC export, which needs the trajectories only (a full log-softmax over the vocabulary
+    per agent and step: ~5% of a real-scene rollout on a CPU).
     precision: "fp32" (default) or "bf16": the network computes in bfloat16 on a cast copy of the
     policy (``SmartPolicy.cast``; geometry and the returned log-probs stay float32), 1.5-2x faster
     on CPUs with AMX and on GPUs; the logits differ from fp32 by ~1e-2 (a different sample path).
@@ -84,7 +87,7 @@ class RolloutEngine:
 
     def __init__(self, *, with_grad: bool = False, keep_logits: bool = False,
                  num_steps: int = NUM_FUTURE_TOKENS, precision: str = "fp32", record_context: bool = False,
-                 edge_table_size: int = AUTO_TABLE) -> None:
+                 edge_table_size: int = AUTO_TABLE, scores: bool = True) -> None:
         if not 1 <= num_steps <= NUM_FUTURE_TOKENS:
             raise ValueError(f"num_steps={num_steps}: must be in 1..{NUM_FUTURE_TOKENS}")
         if precision not in PRECISIONS:
@@ -95,7 +98,7 @@ class RolloutEngine:
             raise ValueError(f"edge_table_size={edge_table_size}: {AUTO_TABLE} (auto), 0 (exact) or >= 2 points")
         self.edge_table_size = edge_table_size
         self.with_grad, self.keep_logits, self.num_steps = with_grad, keep_logits, num_steps
-        self.precision = precision
+        self.precision, self.scores = precision, scores
         # keep the teacher-forcing context of the decoded slots (fp32 only: re-scoring is fp32)
         self.record_context = record_context and precision == "fp32" and not with_grad
         self._cast: tuple[tuple, Any] | None = None  # (key of the source policy, its cast copy)
@@ -202,21 +205,22 @@ class RolloutEngine:
                 end_pose_fn=lambda ids, p=flat_pose, tt=flat_type: end_poses(p, tt, ids, traj_tab))
             ids = sampler(logits.reshape(n * a, k), ctx, gen).reshape(n, a)
             ids = torch.where(active, ids, torch.zeros_like(ids))
-            logp_all = torch.log_softmax(logits.float(), -1)
-            logp = logp_all.gather(-1, ids.unsqueeze(-1)).squeeze(-1)
-            entropy = -(logp_all.exp() * logp_all).sum(-1)
+            if self.scores:
+                logp_all = torch.log_softmax(logits.float(), -1)
+                rec["logp"].append(logp_all.gather(-1, ids.unsqueeze(-1)).squeeze(-1) * active)
+                rec["entropy"].append(-(logp_all.exp() * logp_all).sum(-1) * active)
             steps = advance(pose, ttype, ids, traj_tab)  # [N, A, 5, 3]
             steps = torch.where(active[..., None, None], steps, pose.unsqueeze(2).expand_as(steps))
             pose = steps[:, :, -1]
-            for key, val in (("tokens", ids), ("logp", logp * active), ("entropy", entropy * active),
-                             ("pose_work", pose), ("traj", steps)):
+            for key, val in (("tokens", ids), ("pose_work", pose), ("traj", steps)):
                 rec[key].append(val)
             if self.keep_logits:
                 rec["logits"].append(logits)
             if s + 1 < self.num_steps:
                 logits = policy.step(cache, ids, pose, active)
-        return dict(tokens=torch.stack(rec["tokens"], 2), logp=torch.stack(rec["logp"], 2),
-                    entropy=torch.stack(rec["entropy"], 2),
+        scored = self.scores
+        return dict(tokens=torch.stack(rec["tokens"], 2), logp=torch.stack(rec["logp"], 2) if scored else None,
+                    entropy=torch.stack(rec["entropy"], 2) if scored else None,
                     token_valid=active.unsqueeze(-1).expand(-1, -1, self.num_steps).clone(),
                     pose_work=torch.stack(rec["pose_work"], 2), traj_work=torch.cat(rec["traj"], 2),
                     logits=torch.stack(rec["logits"], 2) if self.keep_logits else None,
@@ -234,9 +238,9 @@ def _static_outputs(inp: Any, g: int, steps: int, like: dict[str, Any]) -> dict[
     n, a = inp.num_scenes * g, inp.num_agents
     pose = inp.pose[:, :, NUM_HISTORY_SLOTS - 1].repeat_interleave(g, 0)  # [N, A, 3]
     tok = like["tokens"]
+    scores = {key: None if like[key] is None else like[key].new_zeros(n, a, steps) for key in ("logp", "entropy")}
     out: dict[str, Any] = dict(
-        tokens=tok.new_zeros(n, a, steps), logp=like["logp"].new_zeros(n, a, steps),
-        entropy=like["entropy"].new_zeros(n, a, steps),
+        tokens=tok.new_zeros(n, a, steps), **scores,
         token_valid=torch.zeros(n, a, steps, dtype=torch.bool, device=tok.device),
         pose_work=pose.unsqueeze(2).expand(-1, -1, steps, -1).contiguous(),
         traj_work=pose.unsqueeze(2).expand(-1, -1, steps * STEPS_PER_TOKEN, -1).contiguous(), logits=None)
