@@ -14,6 +14,7 @@ from _train_helpers import CONFIGS, MICRO, VOCAB_SIZE, build_test_vocab, make_cf
 from grbo.errors import ConfigError
 from grbo.train.config import PretrainConfig, load_config
 from grbo.train.imitation import ImitationModule, NonFiniteLossError, WarmupCosine
+from grbo.tokens.vocab import MotionVocab
 from grbo.train.loop import run_pretrain
 
 
@@ -130,3 +131,31 @@ def test_bf16_mixed_precision_trains(vocab_path, tmp_path):
                                 "trainer.precision=bf16"))
     loss = [float(r["train/loss"]) for r in read_log(tmp_path / "bf16")[0]]
     assert res.global_step == 2 and len(loss) == 2 and all(math.isfinite(v) for v in loss)
+
+
+def test_loss_of_the_trimmed_pass_equals_the_full_next_token_loss(vocab_path, tmp_path):
+    """compute_loss runs slots 0 .. 16 and the head on the loss entries only: the same loss,
+    accuracy and count as ``next_token_loss`` over the logits of a full 18-slot pass."""
+    import torch
+
+    from grbo.data.synth import generate
+    from grbo.model.inputs import build_inputs
+    from grbo.tokens.match import tokenize
+    from grbo.train.data import collate_samples, filter_far_from_av, prepare_sample
+    from grbo.train.losses import next_token_loss
+
+    cfg = make_cfg(vocab_path, tmp_path / "eq", "model.dropout=0.0", "model.hist_drop_prob=0.0")
+    torch.manual_seed(0)
+    module = ImitationModule(cfg, MotionVocab.load(vocab_path)).train()
+    gen = torch.Generator().manual_seed(0)
+    batch = collate_samples([prepare_sample(s, cfg.data, gen) for s in generate(3, 5, density=0.5)])
+    trimmed = module.compute_loss(batch)
+    scn = batch.scene
+    tokens = filter_far_from_av(tokenize(scn, module.vocab), scn, cfg.data.max_av_distance)
+    logits = module.policy(build_inputs(scn, module.vocab, tokens))
+    assert logits.shape[2] == 18
+    full = next_token_loss(logits, tokens.token, tokens.valid, batch.train_mask & scn.agents.mask,
+                           label_smoothing=cfg.optim.label_smoothing)
+    assert int(trimmed.count) == int(full.count) > 100
+    assert abs(float(trimmed.loss) - float(full.loss)) < 1e-5
+    assert abs(float(trimmed.accuracy) - float(full.accuracy)) < 1e-6

@@ -198,12 +198,14 @@ class SmartPolicy(nn.Module):
 
     # ---- teacher-forced ----------------------------------------------------------------------
     def forward(self, inp: PolicyInputs, map_enc: MapEncoding | None = None, group_size: int = 1,
-                context: TeacherContext | None = None) -> Tensor:
+                context: TeacherContext | None = None, rows: Tensor | None = None) -> Tensor:
         """Teacher-forced logits [R, A, T, K] over the T slots of ``inp`` (the output at slot s
         predicts slot s + 1). With ``group_size`` G, the R = B*G rows of ``inp`` are G rollouts
         of each of B scenes (rows b*G .. b*G+G-1, e.g. ``inputs.repeat_interleave(G).with_future``)
         and the map is encoded once per scene. ``map_enc`` reuses an encoding of the B scenes.
-        ``context``: a ``teacher_context`` of the same ``inp`` (then map_enc / group_size are its own)."""
+        ``context``: a ``teacher_context`` of the same ``inp`` (then map_enc / group_size are its own).
+        ``rows`` [R, A, T] bool: only these outputs, as logits [M, K] in row-major order (a loss that
+        reads few of them skips the vocabulary-wide head for the others)."""
         if context is None:
             context = self.teacher_context(inp, map_enc, group_size)
             map_enc = context.map_enc
@@ -214,7 +216,7 @@ class SmartPolicy(nn.Module):
             return self.t_layers[layer_i].project_source(xs)
 
         x = self._layers(context.x, context.edges, temporal_kv, map_enc)
-        return self._logits(x, inp.pose, inp.goal.unsqueeze(2), inp.goal_valid.unsqueeze(2))
+        return self._logits(x, inp.pose, inp.goal.unsqueeze(2), inp.goal_valid.unsqueeze(2), rows)
 
     def teacher_context(self, inp: PolicyInputs, map_enc: MapEncoding | None = None,
                         group_size: int = 1) -> TeacherContext:
@@ -483,13 +485,13 @@ class SmartPolicy(nn.Module):
         agents = plan_buckets(a_rows, a_idx, e.a_mask.reshape(q, -1), a_rel, valid.index_select(0, a_rows), **fast)
         return [temporal, to_map, agents]
 
-    def _logits(self, x: Tensor, pose: Tensor, goal: Tensor, goal_valid: Tensor) -> Tensor:
-        """x [R, A, T, h] -> logits [R, A, T, K]; the goal embedding (if enabled) is added first.
-        goal [R, A, 1, 2] working frame, goal_valid [R, A, 1]."""
+    def _logits(self, x: Tensor, pose: Tensor, goal: Tensor, goal_valid: Tensor, rows: Tensor | None = None) -> Tensor:
+        """x [R, A, T, h] -> logits [R, A, T, K] (or [M, K] of the ``rows`` [R, A, T] marked); the goal
+        embedding (if enabled) is added first. goal [R, A, 1, 2] working frame, goal_valid [R, A, 1]."""
         if self.goal_emb is not None:
             rel = relative_pose_features(goal, pose[..., 2], pose[..., :2], pose[..., 2])[..., :2]
             x = x + masked_fill_rows(self.goal_emb(rel), goal_valid.expand(rel.shape[:-1]))
-        return self.head(x).float()
+        return self.head(x if rows is None else x[rows]).float()
 
 
 def _expand_cache(cache: DecodeCache, g: int) -> DecodeCache:

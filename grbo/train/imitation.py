@@ -2,8 +2,9 @@
 
 Per batch (all on the training device, vectorised over scenes and agents):
 ``tokenize`` (rolling matching, reference 2.2) -> ``filter_far_from_av`` (reference 1.1) ->
-``build_inputs`` -> teacher-forced ``policy(inputs)`` (logits [B, A, 18, K], slot s predicts
-slot s + 1) -> ``next_token_loss`` over output slots 1 .. 16 (reference 4).
+``build_inputs`` -> teacher-forced ``policy(inputs)`` over slots 0 .. 16 (slot s predicts slot
+s + 1) -> the next-token loss over output slots 1 .. 16 (reference 4; ``ntp_targets``), with the
+vocabulary head run for the loss entries only (the same value as ``next_token_loss`` of all logits).
 
 Resumability: the checkpoint carries the global RNG states (CPU, CUDA, numpy, python) and they are
 put back right before the first batch after a restore, so dropout and history dropping draw the
@@ -21,6 +22,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from grbo.constants import NUM_TOKEN_SLOTS
 from grbo.errors import ConfigError, GrboError
@@ -31,7 +33,7 @@ from grbo.tokens.match import tokenize
 from grbo.tokens.vocab import MotionVocab
 from grbo.train.config import PretrainConfig, to_dict
 from grbo.train.data import TrainBatch, filter_far_from_av
-from grbo.train.losses import TokenLoss, next_token_loss
+from grbo.train.losses import FIRST_PRED_SLOT, TokenLoss, ntp_targets, token_cross_entropy
 
 CKPT_KEY = "grbo"
 
@@ -104,11 +106,15 @@ class ImitationModule(L.LightningModule):
         scn = batch.scene
         vocab = self.vocab.to(scn.device)
         tokens = filter_far_from_av(tokenize(scn, vocab), scn, self.cfg.data.max_av_distance)
-        # slots 0 .. 16: the output at slot 17 predicts nothing, and slot 17 changes no earlier output
-        logits = self.policy(build_inputs(scn, vocab, tokens).slots(NUM_TOKEN_SLOTS - 1))
         train_mask = batch.train_mask & scn.agents.mask
-        return next_token_loss(logits, tokens.token, tokens.valid, train_mask,
-                               label_smoothing=self.cfg.optim.label_smoothing)
+        labels, mask = ntp_targets(tokens.token, tokens.valid, train_mask)  # output slots 1 .. 16
+        # slots 0 .. 16 (the output at slot 17 predicts nothing, and slot 17 changes no earlier
+        # output); the head runs for the loss entries only
+        rows = F.pad(mask, (FIRST_PRED_SLOT, 0))  # [B, A, 17]
+        logits = self.policy(build_inputs(scn, vocab, tokens).slots(NUM_TOKEN_SLOTS - 1), rows=rows)
+        picked = labels[mask]
+        return token_cross_entropy(logits, picked, torch.ones_like(picked, dtype=torch.bool),
+                                   label_smoothing=self.cfg.optim.label_smoothing)
 
     def training_step(self, batch: TrainBatch, batch_idx: int) -> torch.Tensor:
         out = self.compute_loss(batch)
