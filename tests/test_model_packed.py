@@ -155,3 +155,24 @@ def test_teacher_forcing_encodes_only_the_map_its_agents_read():
         # the map encoder's own gradients to rounding; the rest within 1e-3 (gradients reaching a
         # component MLP through its edge table sum many small terms: ~2e-4 from rounding alone)
         assert rel < (1e-4 if name.startswith("map_") else 1e-3), (name, float(rel))
+
+
+@pytest.mark.parametrize("recompute", [False, True])
+def test_attention_gradients_agree_with_finite_differences(recompute):
+    """The autograd path of a layer (gathers, relative embeddings moved to the query and aggregate
+    sides, gated update) against numerical differentiation, float64, with and without recomputation."""
+    torch.manual_seed(0)
+    h, heads, d, e, n, m = 8, 2, 4, 5, 3, 7
+    layer = GatedAttention(h, heads, d, 0.0, bipartite=True).double()
+    x = torch.randn(e, h, dtype=torch.float64, requires_grad=True)
+    k = torch.randn(m, heads * d, dtype=torch.float64, requires_grad=True)
+    v = torch.randn(m, heads * d, dtype=torch.float64, requires_grad=True)
+    rel = torch.randn(e, n, h, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, m, (e, n))
+    mask = torch.rand(e, n) > 0.3
+    mask[0] = False  # a query without edges
+
+    def fn(x, k, v, rel):
+        return layer.forward_gathered(x, k, v, idx, rel, mask, recompute=recompute)
+
+    assert torch.autograd.gradcheck(fn, (x, k, v, rel), eps=1e-6, atol=1e-6)
