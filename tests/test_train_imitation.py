@@ -12,9 +12,9 @@ import pytest
 from _train_helpers import CONFIGS, MICRO, VOCAB_SIZE, build_test_vocab, make_cfg, read_log
 
 from grbo.errors import ConfigError
+from grbo.tokens.vocab import MotionVocab
 from grbo.train.config import PretrainConfig, load_config
 from grbo.train.imitation import ImitationModule, NonFiniteLossError, WarmupCosine
-from grbo.tokens.vocab import MotionVocab
 from grbo.train.loop import run_pretrain
 
 
