@@ -133,7 +133,8 @@ class SmartPolicy(nn.Module):
         """Encode the map segments of B scenes once: -> MapEncoding with feat [B, S, h]. ``decoding``:
         the encoding serves incremental decoding (``begin`` / ``step``), whose map-to-agent searches
         then read per-cell candidate lists (``build_grid``: built once, read at every step).
-        ``need`` [B, S] bool: the only segments whose features will be read (``segments_read``). The
+        ``need`` [B, S] bool: the only segments whose features will be read (``teacher_context``
+        passes those its agent slots' map neighbours name). The
         map layers then run for what those depend on and no more: the last layer for ``need``, each
         earlier one also for the map-map neighbours of the next one's queries; the features of
         ``need`` are exact, the other segments' come out zero. ``frame``: this ``map_frame``."""
