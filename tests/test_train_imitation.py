@@ -157,5 +157,5 @@ def test_loss_of_the_trimmed_pass_equals_the_full_next_token_loss(vocab_path, tm
     full = next_token_loss(logits, tokens.token, tokens.valid, batch.train_mask & scn.agents.mask,
                            label_smoothing=cfg.optim.label_smoothing)
     assert int(trimmed.count) == int(full.count) > 100
-    assert abs(float(trimmed.loss) - float(full.loss)) < 1e-5
+    assert abs(float(trimmed.loss.detach()) - float(full.loss.detach())) < 1e-5
     assert abs(float(trimmed.accuracy) - float(full.accuracy)) < 1e-6
