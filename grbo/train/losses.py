@@ -79,15 +79,13 @@ def next_token_loss(logits: Tensor, token: Tensor, valid: Tensor, train_mask: Te
                     label_smoothing: float = 0.1) -> TokenLoss:
     """Imitation NTP loss (reference section 4).
 
-    logits [B, A, 18, K] (output at slot s predicts slot s + 1), or [B, A, 17, K] from a pass over
-    slots 0 .. 16 only (``PolicyInputs.slots(17)``: slot 17's output predicts nothing, and by
-    causality it changes no earlier output), token [B, A, 18] int64, valid [B, A, 18] bool,
-    train_mask [B, A] bool -> TokenLoss averaged over the masked (agent, slot) entries of output
-    slots 1 .. 16.
+    logits [B, A, 18, K] (output at slot s predicts slot s + 1), token [B, A, 18] int64,
+    valid [B, A, 18] bool, train_mask [B, A] bool -> TokenLoss averaged over the masked
+    (agent, slot) entries of output slots 1 .. 16.
     """
-    if logits.dim() != 4 or logits.shape[2] not in (NUM_TOKEN_SLOTS - 1, NUM_TOKEN_SLOTS):
+    if logits.dim() != 4 or logits.shape[2] != NUM_TOKEN_SLOTS:
         raise ValueError(f"next_token_loss: logits have shape {tuple(logits.shape)}, expected [B, A, "
-                         f"{NUM_TOKEN_SLOTS}, K] or [B, A, {NUM_TOKEN_SLOTS - 1}, K]")
+                         f"{NUM_TOKEN_SLOTS}, K]")
     labels, mask = ntp_targets(token, valid, train_mask)
     pred = logits[:, :, FIRST_PRED_SLOT : LAST_PRED_SLOT + 1]
     return token_cross_entropy(pred, labels, mask, label_smoothing=label_smoothing)
