@@ -176,3 +176,30 @@ def test_attention_gradients_agree_with_finite_differences(recompute):
         return layer.forward_gathered(x, k, v, idx, rel, mask, recompute=recompute)
 
     assert torch.autograd.gradcheck(fn, (x, k, v, rel), eps=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("recompute", [False, True])
+def test_two_layers_over_shared_buckets_agree_with_finite_differences(recompute):
+    """Two layers reading the same packed groups (``SharedRel``: one gradient product for every use
+    of a group's relative embeddings; ``take_rows``: gathers whose backward is a gather) against
+    numerical differentiation, float64: d rel sums both layers' uses, keys read twice sum too."""
+    torch.manual_seed(1)
+    h, heads, d, q, n, m = 8, 2, 4, 9, 4, 6
+    layers = [GatedAttention(h, heads, d, 0.0, bipartite=True).double() for _ in range(2)]
+    idx, mask, valid, _ = _neighbourhood(q, n, m, seed=3)
+    idx[:, :2] = 1  # the same key for several columns and queries
+    mask[valid.nonzero()[0, 0]] = False  # a valid query without edges
+    x = torch.randn(q, h, dtype=torch.float64, requires_grad=True)
+    k = torch.randn(m, heads * d, dtype=torch.float64, requires_grad=True)
+    v = torch.randn(m, heads * d, dtype=torch.float64, requires_grad=True)
+    rows = torch.randn(int(mask.sum()), h, dtype=torch.float64, requires_grad=True)
+
+    def fn(x, k, v, rows):
+        plan = plan_buckets(torch.arange(q), idx, mask, RelTable(rows, real_edge_positions(mask)), valid,
+                            max_buckets=2, overhead=0)
+        assert len(plan) == 2
+        for layer in layers:
+            x = attend(layer, x, k, v, plan, recompute=recompute)
+        return x
+
+    assert torch.autograd.gradcheck(fn, (x, k, v, rows), eps=1e-6, atol=1e-6)

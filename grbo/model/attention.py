@@ -17,6 +17,8 @@ from torch.utils.checkpoint import checkpoint
 
 from grbo.geometry import wrap_angle
 from grbo.model.embed import parameter_versions
+from grbo.model.gather import RowIndex, take_rows
+from grbo.model.shared_rel import SharedRel, rel_scores, rel_sum
 
 _CHUNK_ELEMENTS = 1 << 22  # distance entries per chunk of the neighbour search
 
@@ -213,8 +215,8 @@ class GatedAttention(nn.Module):
         m = self._aggregate(q, k.reshape(e, n, -1), v.reshape(e, n, -1), relf, mask.reshape(e, n))
         return self._update(x, xd, m.reshape(*lead, -1))
 
-    def forward_gathered(self, x: Tensor, k_table: Tensor, v_table: Tensor, idx: Tensor, rel: Tensor | None,
-                         mask: Tensor, *, recompute: bool = False) -> Tensor:
+    def forward_gathered(self, x: Tensor, k_table: Tensor, v_table: Tensor, idx: Tensor, rel: Tensor | SharedRel | None,
+                         mask: Tensor, *, recompute: bool = False, keys: RowIndex | None = None) -> Tensor:
         """``forward`` with each query's keys and values read from the tables k_table, v_table
         [M, inner] by idx [E, n]: x [E, h], rel [E, n, h] or None, mask [E, n] -> [E, h]. With
         ``recompute`` (and autograd recording) the per-edge part (gathers, scores, attention
@@ -224,22 +226,23 @@ class GatedAttention(nn.Module):
         xd = self.norm_dst(x)
         q = self.to_q(xd)
         if recompute and torch.is_grad_enabled():
-            m = checkpoint(self._gather_aggregate, q, k_table, v_table, idx, rel, mask, use_reentrant=False)
+            m = checkpoint(self._gather_aggregate, q, k_table, v_table, idx, rel, mask, keys, use_reentrant=False)
         else:
-            m = self._gather_aggregate(q, k_table, v_table, idx, rel, mask)
+            m = self._gather_aggregate(q, k_table, v_table, idx, rel, mask, keys)
         return self._update(x, xd, m)
 
-    def _gather_aggregate(self, q: Tensor, k_table: Tensor, v_table: Tensor, idx: Tensor, rel: Tensor | None,
-                          mask: Tensor) -> Tensor:
-        """Gather each query's keys and values (idx [E, n] rows of the tables), then ``_aggregate``."""
+    def _gather_aggregate(self, q: Tensor, k_table: Tensor, v_table: Tensor, idx: Tensor,
+                          rel: Tensor | SharedRel | None, mask: Tensor, keys: RowIndex | None = None) -> Tensor:
+        """Gather each query's keys and values (idx [E, n] rows of the tables; ``keys``: idx as a
+        ``RowIndex``, whose backward is a gather too), then ``_aggregate``."""
         shape = (*idx.shape, k_table.shape[-1])
-        flat = idx.reshape(-1)
-        return self._aggregate(q, k_table.index_select(0, flat).view(shape), v_table.index_select(0, flat).view(shape),
-                               rel, mask)
+        keys = keys if keys is not None else RowIndex(idx)
+        return self._aggregate(q, take_rows(k_table, keys).view(shape), take_rows(v_table, keys).view(shape), rel, mask)
 
-    def _aggregate(self, q: Tensor, kf: Tensor, vf: Tensor, relf: Tensor | None, mask: Tensor) -> Tensor:
+    def _aggregate(self, q: Tensor, kf: Tensor, vf: Tensor, relf: Tensor | SharedRel | None, mask: Tensor) -> Tensor:
         """Attention-weighted values: q [E, inner], kf, vf [E, n, inner] the gathered keys and values,
-        relf [E, n, h] or None, mask [E, n] -> m [E, inner]."""
+        relf [E, n, h] (a ``SharedRel`` when several layers read it under autograd) or None, mask [E, n]
+        -> m [E, inner]."""
         hd, d = self.num_heads, self.head_dim
         q = q.reshape(-1, hd, d)  # [E, H, d]
         n = kf.shape[1]
@@ -248,7 +251,11 @@ class GatedAttention(nn.Module):
             wk, bk, wv, bv = self._rel_weights()
             # q . (Wk r + bk) = (Wk^T q) . r + q . bk: per query, not per edge
             q_rel = torch.einsum("ehd,hdc->ech", q, wk)  # [E, h, H]
-            score = torch.baddbmm(score + (q * bk).sum(-1).unsqueeze(-2), relf, q_rel)
+            score = score + (q * bk).sum(-1).unsqueeze(-2)
+            if isinstance(relf, SharedRel):
+                score = score + rel_scores(relf, q_rel)
+            else:
+                score = torch.baddbmm(score, relf, q_rel)
         edge = mask.reshape(q.shape[0], n, 1)
         score = score.masked_fill(~edge, torch.finfo(score.dtype).min) * self.scale
         att = torch.softmax(score, dim=-2) * edge.to(score.dtype)  # rows without edges -> 0
@@ -257,7 +264,7 @@ class GatedAttention(nn.Module):
         m = torch.bmm(att, vf).unflatten(-1, (hd, d)).diagonal(dim1=1, dim2=2).transpose(1, 2)  # [E, H, d]
         if relf is not None:
             # sum_e a_e (Wv r_e + bv) = Wv (sum_e a_e r_e) + bv sum_e a_e
-            r_sum = torch.bmm(att, relf)  # [E, H, h]
+            r_sum = rel_sum(att, relf) if isinstance(relf, SharedRel) else torch.bmm(att, relf)  # [E, H, h]
             m = m + torch.einsum("ehc,hdc->ehd", r_sum, wv) + att.sum(-1).unsqueeze(-1) * bv
         return m.reshape(q.shape[0], hd * d)
 

@@ -23,6 +23,8 @@ import torch
 from torch import Tensor
 
 from grbo.model.attention import GatedAttention, IndexedNeighbours
+from grbo.model.gather import RowIndex, take_rows
+from grbo.model.shared_rel import SharedRel
 
 MAX_BUCKETS = 4
 BUCKET_OVERHEAD_COLUMNS = 4096  # fixed cost of one more group, in (query x column) units (measured on CPU)
@@ -59,8 +61,10 @@ class Bucket:
     rows: Tensor  # [Qb] int64 rows of x
     idx: Tensor  # [Qb, nb] int64 rows of the key table
     mask: Tensor  # [Qb, nb] bool
-    rel: Tensor | None  # [Qb, nb, h] (shared by the layers of one pass)
+    rel: Tensor | SharedRel | None  # [Qb, nb, h] (shared by the layers of one pass)
     indexed: IndexedNeighbours | None = None  # the same for ``GatedAttention.forward_indexed`` (inference)
+    take: RowIndex | None = None  # rows and idx as ``take_rows`` indices (under autograd)
+    keys: RowIndex | None = None
 
 
 def plan_buckets(rows: Tensor, idx: Tensor, mask: Tensor, rel: RelTable | None, valid: Tensor, *,
@@ -85,17 +89,22 @@ def plan_buckets(rows: Tensor, idx: Tensor, mask: Tensor, rel: RelTable | None, 
     keep = keep[order]
     cuts, widths = _best_cuts(extent, max_buckets, overhead)
     sels = [keep[lo:hi] for lo, hi in zip(cuts[:-1], cuts[1:])]
-    rels: list[Tensor | None] = [None] * len(sels)
+    rels: list[Tensor | SharedRel | None] = [None] * len(sels)
     if rel is not None:  # one gather for all groups: its backward zero-fills the edge rows once, not per group
         pos = torch.cat([rel.pos[:, :nb].index_select(0, sel).reshape(-1) for sel, nb in zip(sels, widths)])
-        dense = rel.rows.index_select(0, pos)
+        dense = take_rows(rel.rows, RowIndex(pos))
         parts = dense.split([int(sel.numel()) * nb for sel, nb in zip(sels, widths)])
         rels = [part.view(int(sel.numel()), nb, -1) for part, sel, nb in zip(parts, sels, widths)]
-    out, indexed = [], bool(heads) and not torch.is_grad_enabled()
+        if torch.is_grad_enabled() and dense.requires_grad:  # one gradient product for all layers
+            rels = [SharedRel(part) for part in rels]
+    out, grad = [], torch.is_grad_enabled()
+    indexed = bool(heads) and not grad
     for sel, nb, r in zip(sels, widths, rels):
-        b_idx, b_mask = idx[:, :nb].index_select(0, sel), mask[:, :nb].index_select(0, sel)
-        fast = IndexedNeighbours.build(b_idx, b_mask, r, heads, dtype) if indexed else None
-        out.append(Bucket(rows=rows.index_select(0, sel), idx=b_idx, mask=b_mask, rel=r, indexed=fast))
+        b_rows, b_idx = rows.index_select(0, sel), idx[:, :nb].index_select(0, sel)
+        b_mask = mask[:, :nb].index_select(0, sel)
+        fast = IndexedNeighbours.build(b_idx, b_mask, r, heads, dtype) if indexed else None  # type: ignore[arg-type]
+        out.append(Bucket(rows=b_rows, idx=b_idx, mask=b_mask, rel=r, indexed=fast,
+                          take=RowIndex(b_rows, unique=True) if grad else None, keys=RowIndex(b_idx) if grad else None))
     return out
 
 
@@ -122,10 +131,17 @@ def attend(layer: GatedAttention, x: Tensor, k: Tensor, v: Tensor, buckets: list
     (rows in no bucket are returned unchanged). ``recompute``: under autograd, rebuild each
     bucket's per-edge intermediates in backward instead of storing them
     (``GatedAttention.forward_gathered``)."""
-    for b in buckets:
-        if b.indexed is not None and not torch.is_grad_enabled():
-            x = x.index_copy(0, b.rows, layer.forward_indexed(x.index_select(0, b.rows), k, v, b.indexed))
-            continue
-        out = layer.forward_gathered(x.index_select(0, b.rows), k, v, b.idx, b.rel, b.mask, recompute=recompute)
-        x = x.index_copy(0, b.rows, out)
-    return x
+    if not torch.is_grad_enabled() or any(b.take is None for b in buckets):
+        for b in buckets:
+            if b.indexed is not None and not torch.is_grad_enabled():
+                out = layer.forward_indexed(x.index_select(0, b.rows), k, v, b.indexed)
+            else:
+                out = layer.forward_gathered(x.index_select(0, b.rows), k, v, b.idx, b.rel, b.mask, recompute=recompute)
+            x = x.index_copy(0, b.rows, out)
+        return x
+    if not buckets:
+        return x
+    # under autograd: one copy of x for all groups (each index_copy clones x, forward and backward)
+    outs = [layer.forward_gathered(take_rows(x, b.take), k, v, b.idx, b.rel, b.mask, recompute=recompute,  # type: ignore[arg-type]
+                                   keys=b.keys) for b in buckets]
+    return x.index_copy(0, torch.cat([b.rows for b in buckets]), torch.cat(outs) if len(outs) > 1 else outs[0])
