@@ -132,3 +132,32 @@ def test_batched_tokenization_equals_per_scene(vocab):
     assert torch.equal(both.token[0, :4], ta.token[0]) and torch.equal(both.token[1], tb.token[0])
     assert torch.allclose(both.pose[1], tb.pose[0])
     assert not both.valid[0, 4].any()  # padded agent
+
+
+def _brute_force_token(pose, target, ttype, vocab):
+    """Reference: the summed corner distance to every token of the vocabulary, argmin (lowest id on ties)."""
+    from grbo.geometry import box_corners, to_local
+
+    box = vocab.box[ttype]
+    local = to_local(target[:, :2], pose[:, :2], pose[:, 2])
+    gt = box_corners(local, target[:, 2] - pose[:, 2], box[:, 0], box[:, 1])  # [N, 4, 2]
+    ends = vocab.end_contour[ttype]  # [N, K, 4, 2]
+    cost = (ends - gt[:, None]).norm(dim=-1).sum(-1)  # [N, K]
+    return cost, cost.argmin(-1)
+
+
+def test_pruned_best_token_finds_the_minimum_over_the_whole_vocabulary(vocab):
+    """The centre-distance bound prunes the search; the chosen token still has the least cost of
+    all K (random starts, targets from standing still to far beyond any token)."""
+    g = torch.Generator().manual_seed(5)
+    n = 3000
+    pose = torch.cat([torch.rand(n, 2, generator=g) * 200 - 100, torch.rand(n, 1, generator=g) * 6 - 3], -1)
+    scale = torch.tensor([0.0, 0.3, 3.0, 30.0])[torch.randint(0, 4, (n,), generator=g)]
+    step = torch.randn(n, 3, generator=g) * torch.stack([scale, scale, scale / 10], -1)
+    target = pose + step
+    ttype = torch.randint(0, 3, (n,), generator=g)
+    ours = best_token(pose, target, ttype, vocab)
+    cost, ref = _brute_force_token(pose, target, ttype, vocab)
+    picked = cost.gather(1, ours[:, None]).squeeze(1)
+    assert torch.allclose(picked, cost.amin(-1), rtol=1e-5, atol=1e-5)
+    assert (ours == ref).float().mean() > 0.999  # different only where two tokens tie to rounding

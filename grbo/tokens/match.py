@@ -168,6 +168,11 @@ def best_token(pose: Tensor, target: Tensor, ttype: Tensor, vocab: MotionVocab) 
     ``target`` (minimum summed corner distance over the full vocabulary; ties -> lowest id).
 
     pose [..., 3], target [..., 3], ttype [...] -> [...] int64.
+
+    Exact search with pruning: the summed distance of 4 corners is at least 4 x the distance of the
+    boxes' centres (triangle inequality), so only the ``MATCH_CANDIDATES`` tokens of smallest bound
+    are scored; a row whose best score is not clearly below the next bound is scored against the
+    whole vocabulary.
     """
     shape = torch.broadcast_shapes(pose.shape[:-1], target.shape[:-1], ttype.shape)
     pose = pose.expand(*shape, 3).reshape(-1, 3)
@@ -176,16 +181,51 @@ def best_token(pose: Tensor, target: Tensor, ttype: Tensor, vocab: MotionVocab) 
     box = vocab.box[ttype]  # [N, 2]
     xy_local = to_local(target[:, :2], pose[:, :2], pose[:, 2])
     gt = box_corners(xy_local, target[:, 2] - pose[:, 2], box[:, 0], box[:, 1])  # [N, 4, 2]
-    ends = vocab.end_contour.permute(0, 3, 2, 1)  # [3, 2, 4, K]: x / y of each corner, tokens last
+    ends = vocab.end_contour  # [3, K, 4, 2]
+    centres = ends.mean(2)  # [3, K, 2]
     out = torch.zeros(gt.shape[0], dtype=torch.long, device=gt.device)
-    rows = max(1, _CHUNK_ELEMS // (vocab.size * 4))
-    for t in range(ends.shape[0]):  # per type, so no [N, K, 4, 2] gather of the contours
+    m = min(MATCH_CANDIDATES, vocab.size - 1)
+    for t in range(ends.shape[0]):  # per type
         idx = torch.nonzero(ttype == t).flatten()
-        for i in range(0, idx.numel(), rows):
-            g = gt[idx[i:i + rows]]  # [n, 4, 2]
-            dist = torch.hypot(ends[t, 0] - g[..., 0, None], ends[t, 1] - g[..., 1, None])  # [n, 4, K]
-            out[idx[i:i + rows]] = dist.sum(1).argmin(-1)
+        if idx.numel() == 0:
+            continue
+        g = gt.index_select(0, idx)  # [n, 4, 2]
+        if m < 1:
+            out[idx] = _full_match(ends[t], g)
+            continue
+        centre = centres[t]  # [K, 2]
+        gc = g.mean(1)  # [n, 2]
+        bound = 4 * torch.hypot(centre[:, 0] - gc[:, :1], centre[:, 1] - gc[:, 1:])  # [n, K]
+        lb, cand = bound.topk(m + 1, dim=-1, largest=False, sorted=True)  # [n, m + 1]
+        cand = cand[:, :m]
+        cost = _corner_cost(ends[t][cand], g.unsqueeze(1))  # [n, m]
+        best = cost.amin(-1, keepdim=True)
+        tok = cand.masked_fill(cost != best, vocab.size).amin(-1)  # ties -> lowest id
+        nxt = lb[:, m]
+        unsure = best.squeeze(-1) >= nxt - (1e-5 + 1e-5 * nxt)  # float margin
+        if bool(unsure.any()):
+            tok[unsure] = _full_match(ends[t], g[unsure])
+        out[idx] = tok
     return out.reshape(shape)
+
+
+MATCH_CANDIDATES = 16  # tokens scored per row before the bound check of ``best_token``
+
+
+def _corner_cost(ends: Tensor, g: Tensor) -> Tensor:
+    """Summed corner distance, corners added in order: ends [..., 4, 2], g [..., 4, 2] -> [...]."""
+    d = torch.hypot(ends[..., 0] - g[..., 0], ends[..., 1] - g[..., 1])  # [..., 4]
+    return ((d[..., 0] + d[..., 1]) + d[..., 2]) + d[..., 3]
+
+
+def _full_match(ends: Tensor, g: Tensor) -> Tensor:
+    """Best token over the whole vocabulary: ends [K, 4, 2], g [n, 4, 2] -> [n] (ties -> lowest id)."""
+    k = ends.shape[0]
+    rows = max(1, _CHUNK_ELEMS // (k * 4))
+    out = torch.zeros(g.shape[0], dtype=torch.long, device=g.device)
+    for i in range(0, g.shape[0], rows):
+        out[i:i + rows] = _corner_cost(ends.unsqueeze(0), g[i:i + rows].unsqueeze(1)).argmin(-1)
+    return out
 
 
 # ---- rolling matching ------------------------------------------------------------------------
