@@ -179,10 +179,16 @@ def test_attention_gradients_agree_with_finite_differences(recompute):
 
 
 @pytest.mark.parametrize("recompute", [False, True])
-def test_two_layers_over_shared_buckets_agree_with_finite_differences(recompute):
+@pytest.mark.parametrize("shared", [True, False])
+def test_two_layers_over_shared_buckets_agree_with_finite_differences(recompute, shared, monkeypatch):
     """Two layers reading the same packed groups (``SharedRel``: one gradient product for every use
-    of a group's relative embeddings; ``take_rows``: gathers whose backward is a gather) against
-    numerical differentiation, float64: d rel sums both layers' uses, keys read twice sum too."""
+    of a group's relative embeddings, or autograd's per-use gradients for narrow groups; ``take_rows``:
+    gathers whose backward is a gather) against numerical differentiation, float64: d rel sums both
+    layers' uses, keys read twice sum too."""
+    import grbo.model.packed as packed
+    from grbo.model.shared_rel import SharedRel
+
+    monkeypatch.setattr(packed, "SHARED_REL_MIN_COLUMNS", 1 if shared else 1000)
     torch.manual_seed(1)
     h, heads, d, q, n, m = 8, 2, 4, 9, 4, 6
     layers = [GatedAttention(h, heads, d, 0.0, bipartite=True).double() for _ in range(2)]
@@ -197,7 +203,7 @@ def test_two_layers_over_shared_buckets_agree_with_finite_differences(recompute)
     def fn(x, k, v, rows):
         plan = plan_buckets(torch.arange(q), idx, mask, RelTable(rows, real_edge_positions(mask)), valid,
                             max_buckets=2, overhead=0)
-        assert len(plan) == 2
+        assert len(plan) == 2 and all(isinstance(b.rel, SharedRel) == shared for b in plan)
         for layer in layers:
             x = attend(layer, x, k, v, plan, recompute=recompute)
         return x

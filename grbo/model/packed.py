@@ -28,6 +28,9 @@ from grbo.model.shared_rel import SharedRel
 
 MAX_BUCKETS = 4
 BUCKET_OVERHEAD_COLUMNS = 4096  # fixed cost of one more group, in (query x column) units (measured on CPU)
+# groups at least this wide take ``SharedRel`` under autograd; narrower ones (temporal: <= 6 columns)
+# keep autograd's per-use gradients, whose factors would take more memory than the gradient itself
+SHARED_REL_MIN_COLUMNS = 16
 
 
 @dataclass(frozen=True)
@@ -96,7 +99,7 @@ def plan_buckets(rows: Tensor, idx: Tensor, mask: Tensor, rel: RelTable | None, 
         parts = dense.split([int(sel.numel()) * nb for sel, nb in zip(sels, widths)])
         rels = [part.view(int(sel.numel()), nb, -1) for part, sel, nb in zip(parts, sels, widths)]
         if torch.is_grad_enabled() and dense.requires_grad:  # one gradient product for all layers
-            rels = [SharedRel(part) for part in rels]
+            rels = [SharedRel(part) if nb >= SHARED_REL_MIN_COLUMNS else part for part, nb in zip(rels, widths)]
     out, grad = [], torch.is_grad_enabled()
     indexed = bool(heads) and not grad
     for sel, nb, r in zip(sels, widths, rels):

@@ -40,12 +40,12 @@ class _Factors:
 
 def rel_scores(rel: SharedRel, u: Tensor) -> Tensor:
     """r @ u: u [E, h, H] -> [E, n, H]."""
-    return _Scores.apply(u, rel.link, rel.value, rel.factors)
+    return _Use.apply(u, rel.link, rel.value, rel.factors, True)
 
 
 def rel_sum(att: Tensor, rel: SharedRel) -> Tensor:
     """a @ r: att [E, H, n] -> [E, H, h]."""
-    return _Sum.apply(att, rel.link, rel.value, rel.factors)
+    return _Use.apply(att, rel.link, rel.value, rel.factors, False)
 
 
 class _Source(Function):
@@ -66,31 +66,24 @@ class _Source(Function):
         return torch.bmm(left, right), None
 
 
-class _Scores(Function):
-    @staticmethod
-    def forward(ctx, u: Tensor, link: Tensor, value: Tensor, factors: _Factors) -> Tensor:  # type: ignore[override]
-        ctx.value, ctx.factors = value, factors
-        ctx.save_for_backward(u)
-        return torch.bmm(value, u)
+class _Use(Function):
+    """One use of r: r @ x (``right``, x [E, h, H]) or x @ r (x [E, H, n])."""
 
     @staticmethod
-    def backward(ctx, g: Tensor) -> tuple[Tensor, Tensor, None, None]:  # type: ignore[override]
-        (u,) = ctx.saved_tensors
-        ctx.factors.left.append(g)
-        ctx.factors.right.append(u.transpose(1, 2))
-        return torch.bmm(ctx.value.to(g.dtype).transpose(1, 2), g), g.new_zeros(()), None, None
-
-
-class _Sum(Function):
-    @staticmethod
-    def forward(ctx, att: Tensor, link: Tensor, value: Tensor, factors: _Factors) -> Tensor:  # type: ignore[override]
-        ctx.value, ctx.factors = value, factors
-        ctx.save_for_backward(att)
-        return torch.bmm(att, value)
+    def forward(ctx, x: Tensor, link: Tensor, value: Tensor, factors: _Factors,  # type: ignore[override]
+                right: bool) -> Tensor:
+        ctx.value, ctx.factors, ctx.right = value, factors, right
+        ctx.save_for_backward(x)
+        return torch.bmm(value, x) if right else torch.bmm(x, value)
 
     @staticmethod
-    def backward(ctx, g: Tensor) -> tuple[Tensor, Tensor, None, None]:  # type: ignore[override]
-        (att,) = ctx.saved_tensors
-        ctx.factors.left.append(att.transpose(1, 2))
+    def backward(ctx, g: Tensor) -> tuple[Tensor, Tensor, None, None, None]:  # type: ignore[override]
+        (x,) = ctx.saved_tensors
+        r_t = ctx.value.to(g.dtype).transpose(1, 2)
+        if ctx.right:  # d r += g @ x^T, d x = r^T @ g
+            ctx.factors.left.append(g)
+            ctx.factors.right.append(x.transpose(1, 2))
+            return torch.bmm(r_t, g), g.new_zeros(()), None, None, None
+        ctx.factors.left.append(x.transpose(1, 2))  # d r += x^T @ g, d x = g @ r^T
         ctx.factors.right.append(g)
-        return torch.bmm(g, ctx.value.to(g.dtype).transpose(1, 2)), g.new_zeros(()), None, None
+        return torch.bmm(g, r_t), g.new_zeros(()), None, None, None
