@@ -25,10 +25,6 @@ class SharedRel:
         self.factors = _Factors()
         self.link = _Source.apply(rel, self.factors)
 
-    @property
-    def shape(self) -> torch.Size:
-        return self.value.shape
-
 
 class _Factors:
     """d r = sum_i left_i [E, n, k_i] @ right_i [E, k_i, h], collected during backward."""
