@@ -161,5 +161,7 @@ def test_chunked_top_k_equals_torch_topk():
         assert val.shape == (300, k) and torch.equal(val, ref)
         assert torch.equal(x.gather(1, idx), val)
         assert int(torch.sort(idx, -1).values.diff(dim=-1).eq(0).sum()) == 0  # distinct columns per row
+        uval, uidx = top_k_rows(x, k, sorted=False)  # the same set, in no particular order
+        assert torch.equal(uval.sort(-1, descending=True).values, ref) and torch.equal(x.gather(1, uidx), uval)
     narrow = torch.randn(7, 100, generator=gen)
     assert torch.equal(top_k_rows(narrow, 48)[1], narrow.topk(48, dim=-1).indices)  # plain topk below 4 chunks

@@ -221,3 +221,43 @@ def test_temporal_edges_use_a_verified_table_and_edges_outside_it_are_exact():
     assert torch.allclose(fast[outside], exact[outside], atol=1e-6)  # beyond the table's range: exact
     err = (fast[~outside] - exact[~outside]).abs().max()
     assert 0 < err < 1e-2, err  # interpolated (normalised rows: unit scale)
+
+
+def test_inference_chunks_written_in_place_equal_the_module_path_bitwise():
+    """Without autograd, FourierEmbedding writes its row chunks into one output (no concatenation):
+    the same kernels as ``out`` on each chunk, so the very same values, with and without a table;
+    and the autograd path, which concatenates the chunks, gives them too."""
+    from grbo.model.embed import _ROW_CHUNK
+
+    torch.manual_seed(0)
+    emb = FourierEmbedding(3, 32, 16)
+    rows = 2 * _ROW_CHUNK + 123
+    x = torch.randn(rows, 3) * torch.tensor([10.0, 3.0, 3.0])
+    table = emb.tabulate([0.0, -3.2, -3.2], [40.0, 3.2, 3.2], 256)
+    for tab in (None, table):
+        with torch.no_grad():
+            fast = emb(x, table=tab)
+            per_chunk = torch.cat([emb._rows(x[i:i + _ROW_CHUNK], [], tab) for i in range(0, rows, _ROW_CHUNK)])
+        assert fast.shape == (rows, 32) and torch.equal(fast, per_chunk)
+        if tab is None:  # the autograd path (chunks concatenated) gives the same values
+            assert torch.equal(emb(x).detach(), fast)
+
+
+def test_normalize_rel_is_layer_norm_without_affine_in_values_and_gradients():
+    """normalize_rel passes an identity affine (torch's fast CPU kernel): the same values and input
+    gradients as a LayerNorm without one."""
+    import torch.nn.functional as F
+
+    from grbo.model.attention import normalize_rel
+
+    torch.manual_seed(1)
+    x = (torch.randn(500, 64) * 3 + 1).requires_grad_()
+    g = torch.randn(500, 64)
+    (normalize_rel(x) * g).sum().backward()
+    ours = x.grad.clone()
+    x.grad = None
+    ref = F.layer_norm(x, (64,))
+    (ref * g).sum().backward()
+    assert torch.equal(normalize_rel(x), ref) and torch.allclose(ours, x.grad, atol=1e-6, rtol=0)
+    out = ref.detach()
+    assert float(out.mean(-1).abs().max()) < 1e-5 and abs(float(out.std(-1, correction=0).mean()) - 1) < 1e-3

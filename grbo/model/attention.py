@@ -369,8 +369,11 @@ def _head_blocks(q: Tensor) -> Tensor:
 
 def normalize_rel(rel: Tensor) -> Tensor:
     """LayerNorm without affine of edge embeddings [..., h]: done once and shared by every layer
-    (each layer's affine is folded into its projections, ``GatedAttention._rel_weights``)."""
-    return F.layer_norm(rel, rel.shape[-1:])
+    (each layer's affine is folded into its projections, ``GatedAttention._rel_weights``). An identity
+    affine is passed anyway: the same values and gradients, but torch's CPU kernel takes its vectorised
+    path only with one (float32, 64 wide: ~2x faster forward and backward)."""
+    h = rel.shape[-1]
+    return F.layer_norm(rel, (h,), rel.new_ones(h), rel.new_zeros(h))
 
 
 def masked_fill_rows(x: Tensor, valid: Tensor) -> Tensor:

@@ -90,18 +90,28 @@ class FourierEmbedding(nn.Module):
         # under autograd a table is read in one piece (the backward of each chunk's lookup would
         # zero-fill and add a gradient of the whole table: 1.5x slower at 16 chunks)
         step = _ROW_CHUNK if table is None or not torch.is_grad_enabled() else max(1, flat.shape[0])
+        if not torch.is_grad_enabled() and flat.shape[0] > step:  # chunks written in place (no concatenation)
+            res = flat.new_empty(flat.shape[0], self.hidden_dim, dtype=self.w2.dtype)
+            for i in range(0, flat.shape[0], step):
+                self._rows(flat[i:i + step], [c[i:i + step] for c in cats], table, out=res[i:i + step])
+            return res.reshape(*lead, self.hidden_dim)
         parts = [self._rows(flat[i:i + step], [c[i:i + step] for c in cats], table)
                  for i in range(0, flat.shape[0], step)]
         if not parts:  # no rows (e.g. no edges at all)
             parts = [self.out(flat.new_zeros(0, self.hidden_dim, dtype=self.w2.dtype))]
         return (torch.cat(parts, 0) if len(parts) != 1 else parts[0]).reshape(*lead, self.hidden_dim)
 
-    def _rows(self, x: Tensor, cats: list[Tensor], table: FourierTable | None) -> Tensor:
-        """x [E, D] (one chunk), cats [E, h] each -> [E, h]."""
-        out = self._components(x) if table is None else table.lookup(x) + self.b2.sum(0)
+    def _rows(self, x: Tensor, cats: list[Tensor], table: FourierTable | None, out: Tensor | None = None) -> Tensor:
+        """x [E, D] (one chunk), cats [E, h] each -> [E, h] (written into ``out`` when given: no
+        autograd; the same kernels as ``self.out``, so the same values)."""
+        s = self._components(x) if table is None else table.lookup(x) + self.b2.sum(0)
         for c in cats:
-            out = out + c
-        return self.out(out)
+            s = s + c
+        if out is None:
+            return self.out(s)
+        norm, _, lin = self.out
+        hid = F.layer_norm(s, norm.normalized_shape, norm.weight, norm.bias, norm.eps).relu_()
+        return torch.addmm(lin.bias, hid, lin.weight.t(), out=out)
 
     def _hidden(self, xd: Tensor, d: int) -> Tensor:
         """Hidden layer of component d's MLP: xd [E, 1] -> ReLU(LN(Linear(features))) [E, h].

@@ -73,27 +73,26 @@ def get_sampler(name: str) -> Sampler:
     return SAMPLERS[name]
 
 
-def top_k_rows(logits: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """``logits.topk(k, dim=-1)`` (values descending and their columns, [N, k] each), exact, faster
-    on CPUs for a wide vocabulary: the k largest values lie in the k chunks of c columns with the
-    largest maxima, so only those k * c candidates go through the top-k (2048 columns, k = 48:
-    384 candidates, ~1.5x faster than the full top-k at one thread). Ties at the k-th value may
-    pick other columns of that value than ``topk`` does. Elsewhere (GPUs, narrow rows): ``topk``."""
+def top_k_rows(logits: Tensor, k: int, *, sorted: bool = True) -> tuple[Tensor, Tensor]:
+    """``logits.topk(k, dim=-1)`` (values and their columns, [N, k] each; descending unless
+    ``sorted=False``, then in no particular order), exact, faster on CPUs for a wide vocabulary:
+    the k largest values lie in the k chunks with the largest maxima, so only those k * c candidates
+    go through the top-k (2048 columns, k = 48: 384 candidates). Chunk j holds the columns j, j + V/c,
+    j + 2 V/c, ..., so that its maximum is a reduction over the outer axis of a [N, c, V/c] view (4x
+    faster on CPUs than maxima of c adjacent columns). Ties at the k-th value may pick other columns
+    of that value than ``topk`` does. Elsewhere (GPUs, narrow rows): ``topk``."""
     n, v = logits.shape
     k = min(k, v)
     c = 1
     while c < 8 and v % (2 * c) == 0 and 2 * c * k * 4 <= v:
         c *= 2
     if logits.device.type != "cpu" or c < 4 or n == 0:
-        return logits.topk(k, dim=-1)
-    m = logits.reshape(n, v // c, c)
-    while m.shape[-1] > 1:  # chunk maxima by halving (faster than amax over a short last axis)
-        w = m.shape[-1] // 2
-        m = torch.maximum(m[..., :w], m[..., w:])
-    chunk = m.squeeze(-1).topk(k, dim=-1, sorted=False).indices  # [N, k] chunks holding the k largest
-    rows = (chunk + torch.arange(n, device=logits.device).unsqueeze(1) * (v // c)).reshape(-1)
-    val, pos = logits.reshape(n * (v // c), c).index_select(0, rows).view(n, k * c).topk(k, dim=-1)
-    return val, chunk.gather(1, pos // c) * c + pos % c
+        return logits.topk(k, dim=-1, sorted=sorted)
+    w = v // c  # chunks
+    chunk = logits.reshape(n, c, w).amax(1).topk(k, dim=-1, sorted=False).indices  # [N, k] chunks holding the k largest
+    cols = (chunk.unsqueeze(-1) + torch.arange(0, v, w, device=logits.device)).view(n, k * c)  # their columns
+    val, pos = logits.gather(1, cols).topk(k, dim=-1, sorted=sorted)
+    return val, cols.gather(1, pos)
 
 
 def sample_categorical(logits: Tensor, gen: torch.Generator | None) -> Tensor:

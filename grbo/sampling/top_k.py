@@ -36,7 +36,7 @@ def top_k(logits: Tensor, ctx: StepContext | None = None, gen: torch.Generator |
     _check_temperature(temperature)
     if k < 1:
         raise ConfigError(f"top_k: k={k} must be >= 1")
-    val, idx = top_k_rows(logits, k)
+    val, idx = top_k_rows(logits, k, sorted=False)  # the draw needs the set, not its order
     pick = sample_categorical(val / temperature, gen)
     return idx.gather(-1, pick.unsqueeze(-1)).squeeze(-1)
 

@@ -37,7 +37,7 @@ def warm_k(logits: Tensor, ctx: StepContext, gen: torch.Generator | None = None,
         raise ConfigError(f"warm_k: t_warm={t_warm} must be >= 0")
     if not temperature > 0:
         raise ConfigError(f"warm_k: temperature={temperature} must be > 0")
-    val, idx = top_k_rows(logits, k)  # [N, k]
+    val, idx = top_k_rows(logits, k, sorted=False)  # [N, k], in top_k's order
     pick = sample_categorical(val / temperature, gen)  # the draw of top_k, same RNG use
     if ctx.step < t_warm and ctx.target is not None:
         has = ctx.target_valid if ctx.target_valid is not None else torch.ones_like(pick, dtype=torch.bool)
