@@ -1,6 +1,5 @@
 # grbo: the two commands a new user needs are `make demo` and `make test`.
 # Both create .venv and install everything on a fresh machine.
-export OMP_WAIT_POLICY ?= PASSIVE
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python

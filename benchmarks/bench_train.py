@@ -78,7 +78,8 @@ def worker(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     run_pretrain(cfg)
     wall = time.perf_counter() - t0
-    rows = list(csv.DictReader(open(sorted((out / "csv").glob("version_*/metrics.csv"))[-1])))
+    logs = sorted((out / "csv").glob("version_*/metrics.csv"), key=lambda f: int(f.parent.name.split("_")[1]))
+    rows = list(csv.DictReader(open(logs[-1])))  # the newest run (version_10 sorts after version_9)
     rates = [float(r["train/scenes_per_s"]) for r in rows if r.get("train/scenes_per_s")]
     rates = rates[max(args.warmup - 1, 0):]
     from grbo.model.policy import SmartPolicy, count_parameters

@@ -4,14 +4,14 @@ Layers (imports point one way): ``geometry, data -> tokens -> model``; ``sim`` k
 nothing of ``model``; ``train``, ``metrics``, ``cli`` sit on top.
 """
 
-import os as _os
+# OpenMP's wait policy is left to libgomp's default (threads spin briefly, then sleep): with
+# OMP_WAIT_POLICY=PASSIVE (grbo's default until session 15) one 2-thread process ran 1.6x slower
+# on a 2-vCPU VM (each parallel region waits for a futex wake-up). Spinning costs a lot only when
+# several multi-threaded processes share the cores; grbo's own worker processes run one thread
+# each, and CPU DDP ranks split the cores (``grbo.train.loop``). Set OMP_WAIT_POLICY=PASSIVE
+# before starting Python when other jobs share the cores.
 
-# OpenMP threads that spin while waiting make multi-threaded CPU runs 5-9x slower whenever the
-# cores are shared; passive waiting costs nothing measurable when they are not. Only effective
-# when grbo is imported before torch (the CLI does); set OMP_WAIT_POLICY yourself to override.
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-from grbo.allocator import tune_malloc as _tune_malloc  # noqa: E402
+from grbo.allocator import tune_malloc as _tune_malloc
 
 _tune_malloc()  # large tensors stay in the heap instead of being page-faulted in every step
 

@@ -4,6 +4,7 @@ torch emulates it and a bf16 run is several times slower than fp32 (measured: pr
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import torch
@@ -25,3 +26,22 @@ def warn_if_slow_bf16(device: torch.device | str, what: str) -> None:
     _warned.add(what)
     warnings.warn(f"{what}: bf16 was asked for, but this CPU has no native bfloat16 (AVX512-BF16 / AMX), "
                   "so it is emulated and much slower than fp32; use fp32 here", RuntimeWarning, stacklevel=3)
+
+
+def cpu_count() -> int:
+    """CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def split_cpu_threads(processes: int, cpus: int | None = None) -> int | None:
+    """Torch threads for each of ``processes`` CPU processes sharing this machine: the CPUs split
+    evenly (at least 1), or None when the user fixed them with ``OMP_NUM_THREADS``. OpenMP threads
+    spin briefly while waiting, which is fast for one process but much slower when more threads
+    than cores compete (measured: two 2-thread pre-training processes on 2 cores, 0.2 scenes/s
+    each against 1.0-1.3 for one alone)."""
+    if os.environ.get("OMP_NUM_THREADS"):
+        return None
+    return max(1, (cpus or cpu_count()) // max(1, processes))

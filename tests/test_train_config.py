@@ -163,3 +163,25 @@ def test_cli_prints_resolved_config_and_reports_bad_keys(capsys):
     assert main(["pretrain", "--config", f, "optim.lrr=1"]) == 2
     err = capsys.readouterr().err
     assert "grbo pretrain: error:" in err and "pretrain_nano.yaml" in err and "optim.lrr" in err
+
+
+def test_cpu_ddp_ranks_split_the_cores(tmp_path, monkeypatch):
+    import torch
+
+    from grbo.hardware import cpu_count
+    from grbo.train.loop import build_trainer
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    before = torch.get_num_threads()
+    try:
+        sets = [f"trainer.out_dir={tmp_path}", "trainer.accelerator=cpu", "data.synthetic={num_scenes: 2}",
+                "trainer.devices=2", "trainer.strategy=ddp"]
+        cfg = load_config(PretrainConfig, None, sets)
+        build_trainer(cfg)  # no processes start before fit
+        assert torch.get_num_threads() == max(1, cpu_count() // 2)
+        torch.set_num_threads(3)
+        monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's choice is kept
+        build_trainer(cfg)
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)

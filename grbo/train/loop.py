@@ -34,7 +34,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from grbo.errors import ConfigError
 from grbo.fsutil import atomic_torch_save, atomic_write_text
-from grbo.hardware import warn_if_slow_bf16
+from grbo.hardware import split_cpu_threads, warn_if_slow_bf16
 from grbo.tokens.vocab import MotionVocab
 from grbo.train.config import PretrainConfig, dump_config, save_config, to_dict
 from grbo.train.data import SceneDataModule
@@ -87,6 +87,8 @@ def build_trainer(cfg: PretrainConfig, callbacks: Sequence[Callback] = (), *,
     on_cpu = t.accelerator == "cpu" or (t.accelerator == "auto" and not torch.cuda.is_available())
     if t.precision == "bf16" and on_cpu:
         warn_if_slow_bf16("cpu", "pre-training")
+    if on_cpu and t.devices > 1 and (threads := split_cpu_threads(t.devices)) is not None:
+        torch.set_num_threads(threads)  # CPU DDP: the ranks of a node share its cores
     strategy: Any = t.strategy
     if t.strategy == "ddp":
         from lightning.pytorch.strategies import DDPStrategy
