@@ -246,7 +246,9 @@ class GatedAttention(nn.Module):
         hd, d = self.num_heads, self.head_dim
         q = q.reshape(-1, hd, d)  # [E, H, d]
         n = kf.shape[1]
-        score = torch.bmm(kf, _head_blocks(q))  # [E, n, H]: per-head q . k as one matmul
+        # [E, n, H]: per-head q . k as one matmul, taken as (Q^T K^T)^T (CPU batched matmuls are ~2x
+        # slower with a narrow last axis, in forward and for the gradient of the queries)
+        score = torch.bmm(_head_blocks(q).transpose(1, 2), kf.transpose(1, 2)).transpose(1, 2)
         if relf is not None:
             wk, bk, wv, bv = self._rel_weights()
             # q . (Wk r + bk) = (Wk^T q) . r + q . bk: per query, not per edge

@@ -70,16 +70,18 @@ class _Use(Function):
                 right: bool) -> Tensor:
         ctx.value, ctx.factors, ctx.right = value, factors, right
         ctx.save_for_backward(x)
-        return torch.bmm(value, x) if right else torch.bmm(x, value)
+        if right:  # as (x^T r^T)^T: CPU batched matmuls are ~2x slower with a narrow (H-wide) last axis
+            return torch.bmm(x.transpose(1, 2), value.transpose(1, 2)).transpose(1, 2)
+        return torch.bmm(x, value)
 
     @staticmethod
     def backward(ctx, g: Tensor) -> tuple[Tensor, Tensor, None, None, None]:  # type: ignore[override]
         (x,) = ctx.saved_tensors
-        r_t = ctx.value.to(g.dtype).transpose(1, 2)
-        if ctx.right:  # d r += g @ x^T, d x = r^T @ g
+        if ctx.right:  # d r += g @ x^T, d x = r^T @ g = (g^T r)^T
             ctx.factors.left.append(g)
             ctx.factors.right.append(x.transpose(1, 2))
-            return torch.bmm(r_t, g), g.new_zeros(()), None, None, None
+            dx = torch.bmm(g.transpose(1, 2), ctx.value.to(g.dtype)).transpose(1, 2)
+            return dx, g.new_zeros(()), None, None, None
         ctx.factors.left.append(x.transpose(1, 2))  # d r += x^T @ g, d x = g @ r^T
         ctx.factors.right.append(g)
-        return torch.bmm(g, r_t), g.new_zeros(()), None, None, None
+        return torch.bmm(g, ctx.value.to(g.dtype).transpose(1, 2)), g.new_zeros(()), None, None, None
