@@ -99,7 +99,9 @@ def test_grbo_rollout_workers_write_the_same_files_as_one_process(tmp_path):
     data = [str(womd / f"{n}.tfrecord") for n in names]
     base = ["rollout", "--checkpoint", str(ckpt), "--data", *data, "--rollouts", "3", "--seed", "5", "--device", "cpu"]
     assert main([*base, "--out", str(tmp_path / "one")]) == 0
+    threads = torch.get_num_threads()
     assert main([*base, "--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+    assert torch.get_num_threads() == threads  # the reading process ran on one thread meanwhile
     for n in names:
         sid = n.split("_", 1)[1]
         a, b = np.load(tmp_path / "one" / f"{sid}.npz"), np.load(tmp_path / "two" / f"{sid}.npz")

@@ -91,12 +91,17 @@ def run(args: argparse.Namespace) -> int:
 
         load_policy(job.checkpoint, "cpu")  # a bad checkpoint fails here, not in every worker's start
         ctx = mp.get_context("spawn")
-        with ctx.Pool(args.workers, initializer=_init_worker, initargs=(job,)) as pool:
-            jobs = ((scn.to("cpu").to_numpy(), str(_scene_path(out, scn)))
-                    for scn in largest_first(scenes, LOOKAHEAD_PER_WORKER * args.workers))
-            written = _report(pool.imap(_worker_scene, jobs), args.rollouts, start)
-            pool.close()
-            pool.join()
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # this process only reads scenes; its spinning threads would slow the workers
+        try:
+            with ctx.Pool(args.workers, initializer=_init_worker, initargs=(job,)) as pool:
+                jobs = ((scn.to("cpu").to_numpy(), str(_scene_path(out, scn)))
+                        for scn in largest_first(scenes, LOOKAHEAD_PER_WORKER * args.workers))
+                written = _report(pool.imap(_worker_scene, jobs), args.rollouts, start)
+                pool.close()
+                pool.join()
+        finally:
+            torch.set_num_threads(threads)
     if not written:
         raise ConfigError(f"--data {' '.join(args.data)} holds no scenes")
     return 0
