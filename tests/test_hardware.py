@@ -26,7 +26,6 @@ def test_slow_bf16_warns_once_per_use_and_never_on_fast_cpus_or_gpus(monkeypatch
         hardware.warn_if_slow_bf16("cpu", "pre-training")
 
 
-
 def test_import_leaves_the_openmp_wait_policy_to_libgomp():
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
     code = "import os, grbo, torch; print(os.environ.get('OMP_WAIT_POLICY', '-'))"

@@ -179,9 +179,10 @@ def test_cpu_ddp_ranks_split_the_cores(tmp_path, monkeypatch):
         cfg = load_config(PretrainConfig, None, sets)
         build_trainer(cfg)  # no processes start before fit
         assert torch.get_num_threads() == max(1, cpu_count() // 2)
-        torch.set_num_threads(3)
-        monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's choice is kept
+        mine = cpu_count() // 2 + 1  # not what the split gives
+        torch.set_num_threads(mine)
+        monkeypatch.setenv("OMP_NUM_THREADS", str(mine))  # the user's choice is kept
         build_trainer(cfg)
-        assert torch.get_num_threads() == 3
+        assert torch.get_num_threads() == mine
     finally:
         torch.set_num_threads(before)

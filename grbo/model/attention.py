@@ -246,9 +246,9 @@ class GatedAttention(nn.Module):
         hd, d = self.num_heads, self.head_dim
         q = q.reshape(-1, hd, d)  # [E, H, d]
         n = kf.shape[1]
-        # [E, n, H]: per-head q . k as one matmul, taken as (Q^T K^T)^T (CPU batched matmuls are ~2x
+        # [E, n, H]: per-head q . k as one matmul, taken as (Q K^T)^T (CPU batched matmuls are ~2x
         # slower with a narrow last axis, in forward and for the gradient of the queries)
-        score = torch.bmm(_head_blocks(q).transpose(1, 2), kf.transpose(1, 2)).transpose(1, 2)
+        score = torch.bmm(_head_blocks(q), kf.transpose(1, 2)).transpose(1, 2)
         if relf is not None:
             wk, bk, wv, bv = self._rel_weights()
             # q . (Wk r + bk) = (Wk^T q) . r + q . bk: per query, not per edge
@@ -287,7 +287,7 @@ class GatedAttention(nn.Module):
         q = proj[:, :inner].reshape(e, hd, d)
         kf = k_table.index_select(0, nb.key_rows).view(e, n, inner)
         bias = nb.bias if nb.rel is None else nb.bias + proj[:, 3 * inner:].unsqueeze(-1)
-        score = torch.baddbmm(bias, _head_blocks(q).transpose(1, 2), kf.transpose(1, 2))  # [E, H, n]
+        score = torch.baddbmm(bias, _head_blocks(q), kf.transpose(1, 2))  # [E, H, n]
         if nb.rel is not None:
             q_rel = torch.einsum("ehd,hdc->ehc", q, fw.rel_query)  # [E, H, h]: Wk^T q per head
             score = torch.baddbmm(score, q_rel, nb.rel.transpose(1, 2))
@@ -363,10 +363,10 @@ def _softmax_last(x: Tensor) -> Tensor:
 
 
 def _head_blocks(q: Tensor) -> Tensor:
-    """Per-head queries q [E, H, d] as a block-diagonal [E, H*d, H] matrix (column j holds head
-    j's query in rows j*d .. j*d+d-1), so that keys [E, n, H*d] @ it = per-head dot products."""
+    """Per-head queries q [E, H, d] as a block-diagonal [E, H, H*d] matrix (row j holds head j's
+    query in columns j*d .. j*d+d-1), so that it @ keys^T [E, H*d, n] = per-head dot products."""
     e, hd, d = q.shape
-    return torch.diag_embed(q.transpose(1, 2)).permute(0, 2, 1, 3).reshape(e, hd * d, hd)
+    return torch.diag_embed(q.transpose(1, 2)).permute(0, 2, 3, 1).reshape(e, hd, hd * d)
 
 
 def normalize_rel(rel: Tensor) -> Tensor:
