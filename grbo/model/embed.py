@@ -11,6 +11,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
+from grbo.model.gather import weighted_rows
+
 _ROW_CHUNK = 4096  # rows per chunk of the Fourier features (measured best on CPU, 2k-8k)
 MLP_EMBED_WIDTH = 128  # first hidden width of MLPEmbedding, fixed even when h = 64 (as in CAT-K)
 # verified edge tables (``FourierEmbedding.verified_table``): largest midpoint interpolation error
@@ -247,7 +249,7 @@ class FourierTable:
         rows = i0.long() + self.offset  # [E, D]
         idx = torch.stack([rows, rows + 1], -1).reshape(x.shape[0], -1)  # [E, 2D]
         w = torch.stack([1 - frac, frac], -1).reshape(x.shape[0], -1).to(self.vals.dtype)
-        return F.embedding_bag(idx, self.vals, per_sample_weights=w, mode="sum")
+        return weighted_rows(self.vals, idx, w)
 
 
 def init_weights(module: nn.Module) -> None:
