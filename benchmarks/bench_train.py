@@ -128,6 +128,7 @@ def main() -> None:
         worker(args)
         return
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
+    print(f"data: {args.data}" + ("" if SHARED.is_dir() else f" ({SHARED} not found)"), flush=True)
     vocab, paths = _vocab(args.data, work)
     if 4 % args.ddp:
         raise SystemExit(f"--ddp {args.ddp}: must divide the 4-scene batch")
