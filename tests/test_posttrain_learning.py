@@ -3,7 +3,7 @@ post-trained with GRBO for a bounded number of iterations collides at least 20% 
 in fixed-seed evaluation rollouts, while the KL to the reference stays small.
 
 The outcome depends on float rounding (another CPU or thread count trains another model from the
-same seeds). Measured on 9 initialisation seeds (``tiny_policy(seed=0..8)``, one Zen 4 CPU): -40% to
+same seeds). Measured on 9 initialisation seeds (``tiny_policy(seed=0..8)``, a Zen 1 EPYC): -40% to
 -80%, median -62%; CI's machine gave -28% for seed 0. The bound sits well below that spread.
 
 Slow (a few minutes on one CPU core): ``pytest -m slow tests/test_posttrain_learning.py``.

@@ -76,7 +76,7 @@ def weighted_rows(table: Tensor, idx: Tensor, w: Tensor) -> Tensor:
 class _WeightedRows(Function):
     @staticmethod
     def forward(ctx, table: Tensor, idx: Tensor, w: Tensor) -> Tensor:  # type: ignore[override]
-        ctx.num_rows = table.shape[0]
+        ctx.num_rows, ctx.dtype = table.shape[0], table.dtype
         ctx.save_for_backward(table if ctx.needs_input_grad[2] else None, idx, w)
         return F.embedding_bag(idx, table, per_sample_weights=w, mode="sum")
 
@@ -87,7 +87,7 @@ class _WeightedRows(Function):
         if ctx.needs_input_grad[0]:  # each table row sums the weighted gradients of the entries naming it
             order, offsets = group_by_row(idx.reshape(-1), ctx.num_rows)
             grad_table = F.embedding_bag(order // idx.shape[1], g, offsets, mode="sum",
-                                         per_sample_weights=w.reshape(-1)[order].to(g.dtype))
+                                         per_sample_weights=w.reshape(-1)[order].to(g.dtype)).to(ctx.dtype)
         if ctx.needs_input_grad[2]:
             grad_w = (table[idx] * g.unsqueeze(1)).sum(-1).to(w.dtype)
         return grad_table, None, grad_w
