@@ -180,6 +180,38 @@ def run_real(threads: int, precision: str, limit: int = 0, table: int | None = N
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
 
 
+def nano_checkpoint(work: Path) -> Path:
+    """A nano checkpoint with random weights (seed 0) and the default vocabulary, written into ``work``."""
+    from grbo.model.checkpoint import save_checkpoint
+    from grbo.model.config import ModelConfig
+    from grbo.model.policy import SmartPolicy
+    from grbo.tokens.vocab import MotionVocab
+
+    vocab = MotionVocab.default()
+    torch.manual_seed(0)
+    return save_checkpoint(work / "nano.pt", SmartPolicy(ModelConfig.preset("nano"), vocab), vocab)
+
+
+def real_scene_steps(data: Path) -> tuple[list[Path], int]:
+    """The real scenes' files and their agent-token-steps for 32 rollouts x 16 token steps."""
+    from grbo.data.womd import read_scenarios
+
+    files = sorted(data.glob("*.tfrecord"))
+    if not files:
+        raise SystemExit(f"no scenes in {data}")
+    return files, sum(32 * 16 * int(next(iter(read_scenarios(f))).agents.sim_mask.sum()) for f in files)
+
+
+def time_rollout_command(ckpt: Path, data: Path, workers: int, threads: int, out: Path) -> float:
+    """Wall seconds of ``grbo rollout`` over ``data`` (32 rollouts, CPU), timed whole."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    cmd = [sys.executable, "-m", "grbo", "rollout", "--checkpoint", str(ckpt), "--data", str(data),
+           "--rollouts", "32", "--device", "cpu", "--workers", str(workers), "--out", str(out)]
+    wall = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True, env=env)
+    return time.perf_counter() - wall
+
+
 def workers_compare(out: Path, rounds: int = 2) -> None:
     """Throughput of the product command over every real scene (32 rollouts x 16 steps, nano, random
     weights, fp32): ``grbo rollout --workers 1`` (one process, 2 threads) against ``--workers 2``
@@ -187,32 +219,16 @@ def workers_compare(out: Path, rounds: int = 2) -> None:
     policy load, reading, writing). -> bench_rollout_workers.{json,md}."""
     import tempfile
 
-    from grbo.data.womd import read_scenarios
     from grbo.fsutil import atomic_write_json, atomic_write_text
-    from grbo.model.checkpoint import save_checkpoint
-    from grbo.model.config import ModelConfig
-    from grbo.model.policy import SmartPolicy
-    from grbo.tokens.vocab import MotionVocab
 
     data = Path(__file__).resolve().parents[2] / "shared" / "data" / "womd"
-    files = sorted(data.glob("*.tfrecord"))
-    if not files:
-        raise SystemExit(f"no scenes in {data}")
-    steps = sum(32 * 16 * int(next(iter(read_scenarios(f))).agents.sim_mask.sum()) for f in files)
+    files, steps = real_scene_steps(data)
     work = Path(tempfile.mkdtemp(prefix="bench_workers_"))
-    vocab = MotionVocab.default()
-    torch.manual_seed(0)
-    ckpt = save_checkpoint(work / "nano.pt", SmartPolicy(ModelConfig.preset("nano"), vocab), vocab)
+    ckpt = nano_checkpoint(work)
     runs: list[dict] = []
     for r in range(rounds):
         for workers, threads in ((1, 2), (2, 1)):
-            env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-            cmd = [sys.executable, "-m", "grbo", "rollout", "--checkpoint", str(ckpt), "--data", str(data),
-                   "--rollouts", "32", "--device", "cpu", "--workers", str(workers),
-                   "--out", str(work / f"o{r}{workers}")]
-            wall = time.perf_counter()
-            subprocess.run(cmd, check=True, capture_output=True, env=env)
-            wall = time.perf_counter() - wall
+            wall = time_rollout_command(ckpt, data, workers, threads, work / f"o{r}{workers}")
             runs.append({"round": r, "workers": workers, "threads_per_process": threads, "wall_s": round(wall, 2),
                          "s_per_scene": round(wall / len(files), 3),
                          "agent_token_steps_per_s": round(steps / wall, 1)})

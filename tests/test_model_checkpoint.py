@@ -110,7 +110,8 @@ def test_grbo_rollout_workers_write_the_same_files_as_one_process(tmp_path):
             assert np.array_equal(a[key], b[key]), (n, key)
     assert main([*base, "--out", str(tmp_path / "x"), "--workers", "0"]) == 2
     bad = [a if a != str(ckpt) else str(tmp_path / "nope.pt") for a in base]
-    assert main([*bad, "--out", str(tmp_path / "x"), "--workers", "2"]) == 2  # fails before any worker starts
+    assert main([*bad, "--out", str(tmp_path / "x"), "--workers", "2"]) == 2  # one message, the pool stops
+    assert not (tmp_path / "x").exists()
 
 
 def test_rollout_workers_get_each_windows_largest_scenes_first():

@@ -28,14 +28,17 @@ import io
 import itertools
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from grbo.cli.options import add_edge_table
 from grbo.constants import CURRENT_INDEX, WOSAC_ROLLOUTS
 from grbo.errors import ConfigError
 from grbo.fsutil import atomic_write_bytes
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 _SAMPLER_OPTIONS = {"argmax": (), "temperature": ("temperature",), "top_k": ("k", "temperature"),
                     "top_p": ("p", "temperature")}
@@ -54,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--temperature", type=float, default=1.0)
     p.add_argument("--p", type=float, default=0.9, help="top_p: nucleus mass")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--device", default="auto", help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
                    help="network compute precision (bf16: faster on AMX CPUs and GPUs)")
     add_edge_table(p, "rollouts")
@@ -65,46 +68,66 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from grbo.data.womd import read_scenarios
-
     if args.rollouts < 1:
         raise ConfigError(f"--rollouts={args.rollouts}: must be >= 1")
     if args.workers < 1:
         raise ConfigError(f"--workers={args.workers}: must be >= 1")
-    if args.workers > 1 and args.device != "cpu":
+    if args.workers > 1 and args.device not in ("cpu", "auto"):
         raise ConfigError(f"--workers={args.workers} is for the CPU; on {args.device} use one process")
     options = {name: getattr(args, name) for name in _SAMPLER_OPTIONS[args.sampler]}
-    job = RolloutJob(checkpoint=str(args.checkpoint), device=args.device, precision=args.precision,
-                     edge_table=args.edge_table, sampler=args.sampler, options=options, rollouts=args.rollouts,
-                     seed=args.seed, label=" ".join([args.sampler] + [f"{k}={v}" for k, v in options.items()]))
+    job = RolloutJob(checkpoint=str(args.checkpoint), device="cpu" if args.workers > 1 else args.device,
+                     precision=args.precision, edge_table=args.edge_table, sampler=args.sampler, options=options,
+                     rollouts=args.rollouts, seed=args.seed,
+                     label=" ".join([args.sampler] + [f"{k}={v}" for k, v in options.items()]))
     out = Path(args.out)
-    scenes = _limited(read_scenarios(args.data), args.limit, out)
-    start, written = time.perf_counter(), 0
     if args.workers == 1:
-        job.load()
-        results = (job.run_scene(scn, _scene_path(out, scn)) for scn in scenes)
-        written = _report(results, args.rollouts, start)
+        written = _run_here(job, args, out)
     else:
-        import multiprocessing as mp
-
-        from grbo.model.checkpoint import load_policy
-
-        load_policy(job.checkpoint, "cpu")  # a bad checkpoint fails here, not in every worker's start
-        ctx = mp.get_context("spawn")
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)  # this process only reads scenes; its spinning threads would slow the workers
-        try:
-            with ctx.Pool(args.workers, initializer=_init_worker, initargs=(job,)) as pool:
-                jobs = ((scn.to("cpu").to_numpy(), str(_scene_path(out, scn)))
-                        for scn in largest_first(scenes, LOOKAHEAD_PER_WORKER * args.workers))
-                written = _report(pool.imap(_worker_scene, jobs), args.rollouts, start)
-                pool.close()
-                pool.join()
-        finally:
-            torch.set_num_threads(threads)
+        written = _run_workers(job, args, out)
     if not written:
         raise ConfigError(f"--data {' '.join(args.data)} holds no scenes")
     return 0
+
+
+def _run_here(job: RolloutJob, args: argparse.Namespace, out: Path) -> int:
+    import torch
+
+    from grbo.data.womd import read_scenarios
+
+    if job.device == "auto":
+        job.device = "cuda" if torch.cuda.is_available() else "cpu"
+    scenes = _limited(read_scenarios(args.data), args.limit, out)
+    start = time.perf_counter()
+    job.load()
+    return _report((job.run_scene(scn, _scene_path(out, scn)) for scn in scenes), args.rollouts, start)
+
+
+def _run_workers(job: RolloutJob, args: argparse.Namespace, out: Path) -> int:
+    """``args.workers`` single-thread processes over the scenes. The pool starts before this process
+    imports torch, so that the workers' start-up (mostly importing torch, ~3.5 s on a 2 GHz core)
+    overlaps this process's own."""
+    import multiprocessing as mp
+
+    start = time.perf_counter()
+    with mp.get_context("spawn").Pool(args.workers, initializer=_init_worker, initargs=(job,)) as pool:
+        import torch
+
+        from grbo.data.womd import read_scenarios
+        from grbo.model.checkpoint import load_policy
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # this process only reads scenes; its spinning threads would slow the workers
+        try:
+            load_policy(job.checkpoint, "cpu")  # a bad checkpoint fails here with one message (the pool stops)
+            scenes = _limited(read_scenarios(args.data), args.limit, out)
+            jobs = ((scn.to("cpu").to_numpy(), str(_scene_path(out, scn)))
+                    for scn in largest_first(scenes, LOOKAHEAD_PER_WORKER * args.workers))
+            written = _report(pool.imap(_worker_scene, jobs), args.rollouts, start)
+            pool.close()
+            pool.join()
+        finally:
+            torch.set_num_threads(threads)
+    return written
 
 
 @dataclasses.dataclass
@@ -132,23 +155,32 @@ class RolloutJob:
 
     def run_scene(self, scn, path: Path) -> tuple[str, int, Path]:
         """Roll out one scene and write its file -> (scenario id, simulated agents, path)."""
+        import torch
+
         gen = torch.Generator(device=self.device).manual_seed(self.seed)
         ro = self.engine.rollout(self.policy, scn, self.sampler, self.rollouts, gen=gen, **self.options)
         return scn.scenario_id[0], int(scn.agents.sim_mask.sum()), write_rollout_npz(path, scn, ro.traj, self.label)
 
 
-_WORKER: dict[str, RolloutJob] = {}
+_WORKER: dict = {}  # "job": this worker's RolloutJob, "error": why it failed to load
 
 
 def _init_worker(job: RolloutJob) -> None:
+    import torch
+
     torch.set_num_threads(1)
-    job.load()
+    try:
+        job.load()
+    except Exception as e:  # noqa: BLE001  (the parent reports a bad checkpoint in one line; a task re-raises)
+        _WORKER["error"] = e
     _WORKER["job"] = job
 
 
 def _worker_scene(item: tuple[dict, str]) -> tuple[str, int, Path]:
     from grbo.data.scenario import Scenario
 
+    if "error" in _WORKER:
+        raise _WORKER["error"]
     arrays, path = item
     return _WORKER["job"].run_scene(Scenario.from_numpy(arrays), Path(path))
 
@@ -188,7 +220,7 @@ def _report(results, rollouts: int, start: float) -> int:
     return n
 
 
-def write_rollout_npz(path: Path, scn, traj: torch.Tensor, sampler: str = "") -> Path:
+def write_rollout_npz(path: Path, scn, traj: Tensor, sampler: str = "") -> Path:
     """Write the rollouts of one scene: traj [R, A, 80, 3] scene-frame poses of all A agents of
     ``scn`` (B = 1); keeps the agents valid at step 10 (see the module docstring for the layout)."""
     keep = scn.agents.sim_mask[0]

@@ -12,9 +12,12 @@ import argparse
 import json
 import time
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
-from grbo.data.scenario import Scenario
 from grbo.errors import ConfigError
+
+if TYPE_CHECKING:
+    from grbo.data.scenario import Scenario
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
