@@ -72,11 +72,14 @@ def _worktree(rev: str, root: Path) -> Path:
     return wt
 
 
-def _run_json(cmd: list[str], tree: Path, threads: int) -> dict:
-    """Run ``cmd`` with ``tree`` first on PYTHONPATH -> the JSON object on its last stdout line."""
-    env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS=str(threads))
-    res = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env, cwd=tree)
-    return json.loads(res.stdout.strip().splitlines()[-1])
+def _run_in(tree: Path, script: str, *args: str, threads: int | None = None) -> str:
+    """Run ``tree/benchmarks/<script> args`` from ``tree`` with ``tree`` first on PYTHONPATH (so that it
+    imports that checkout's grbo, not the venv's) -> its stdout."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    if threads:
+        env["OMP_NUM_THREADS"] = str(threads)
+    cmd = [sys.executable, str(tree / "benchmarks" / script), *args]
+    return subprocess.run(cmd, check=True, capture_output=True, text=True, env=env, cwd=tree).stdout
 
 
 def rollout_factor(root: Path) -> dict:
@@ -84,8 +87,8 @@ def rollout_factor(root: Path) -> dict:
     ref = next(r for r in _recorded(ROLLOUT_REV, "benchmarks/results/bench_rollout.json")["real_scenes"]
                if r["precision"] == "fp32")
     wt = _worktree(ROLLOUT_REV, root)
-    now = _run_json([sys.executable, str(wt / "benchmarks" / "bench_rollout.py"), "--real", "--threads", "1",
-                     "--precision", "fp32"], wt, 1)
+    out = _run_in(wt, "bench_rollout.py", "--real", "--threads", "1", "--precision", "fp32", threads=1)
+    now = json.loads(out.strip().splitlines()[-1])
     xeon = {r["scene"]: r["wall_s"] for r in ref["per_scene"]}
     ratios = {r["scene"]: round(r["wall_s"] / xeon[r["scene"]], 3) for r in now["per_scene"] if r["scene"] in xeon}
     return {"rev": ROLLOUT_REV, "setting": "17 real scenes, 32 x 16 rollouts, 1 thread, fp32, that commit's code",
@@ -94,10 +97,9 @@ def rollout_factor(root: Path) -> dict:
             "range": [min(ratios.values()), max(ratios.values())]}
 
 
-def _bench_train(script: Path, tree: Path, out: Path, steps: int) -> dict:
-    subprocess.run([sys.executable, str(script), "--out", str(out), "--models", "nano", "--precision", "fp32",
-                    "--threads", "2", "--steps", str(steps), "--warmup", "2"], check=True, capture_output=True,
-                   env=dict(os.environ, PYTHONPATH=str(tree)), cwd=tree)
+def _bench_train(tree: Path, out: Path, steps: int) -> dict:
+    _run_in(tree, "bench_train.py", "--out", str(out), "--models", "nano", "--precision", "fp32", "--threads", "2",
+            "--steps", str(steps), "--warmup", "2")
     res = json.loads((out / "bench_train.json").read_text())["results"]
     return next(r for r in res if r.get("variant", "current") == "current" and r["precision"] == "fp32")
 
@@ -108,7 +110,7 @@ def train_factor(root: Path) -> dict:
     ref = next(r for r in _recorded(TRAIN_REV, "benchmarks/results/bench_train.json")["results"]
                if r.get("variant") == "current" and r["precision"] == "fp32")
     wt = _worktree(TRAIN_REV, root)
-    now = _bench_train(wt / "benchmarks" / "bench_train.py", wt, root / "train_old", steps=4)
+    now = _bench_train(wt, root / "train_old", steps=4)
     ratios = [round(x / h, 3) for x, h in zip(ref["scenes_per_s_all"], now["scenes_per_s_all"])]
     return {"rev": TRAIN_REV, "setting": "nano, 4-scene real batches, 2 threads, fp32, 4 steps after 2 warm-up",
             "xeon_scenes_per_s": round(ref["scenes_per_s"], 3), "xeon_load": ref["load_average_1min_start"],
@@ -124,9 +126,7 @@ def step_factor(root: Path) -> dict:
     ref = _recorded(STEP_REV, "benchmarks/results/bench_posttrain.json")
     wt = _worktree(STEP_REV, root)
     out = root / "posttrain_old"
-    subprocess.run([sys.executable, str(wt / "benchmarks" / "bench_posttrain.py"), "--out", str(out), "--scenes", "2",
-                    "--device", "cpu"], check=True, capture_output=True,
-                   env=dict(os.environ, PYTHONPATH=str(wt), OMP_NUM_THREADS="1"), cwd=wt)
+    _run_in(wt, "bench_posttrain.py", "--out", str(out), "--scenes", "2", "--device", "cpu", threads=1)
     now = json.loads((out / "bench_posttrain.json").read_text())
     variants = [v for v in ref["variants"] if "fp32" in v]
     phases = ("forward_backward_s", "rollout_s", "iteration_s")
@@ -150,7 +150,7 @@ def current_rollouts(root: Path, rounds: int) -> dict:
 
 
 def current_train(root: Path) -> dict:
-    r = _bench_train(REPO / "benchmarks" / "bench_train.py", REPO, root / "train_now", steps=8)
+    r = _bench_train(REPO, root / "train_now", steps=8)
     return {"setting": "bench_train.py --models nano --precision fp32 --threads 2 --steps 8 --warmup 2",
             "scenes_per_s": round(r["scenes_per_s"], 3), "peak_rss_gb": round(r["peak_rss_gb"], 2)}
 

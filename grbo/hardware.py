@@ -12,6 +12,13 @@ import torch
 _warned: set[str] = set()
 
 
+def resolve_device(name: str) -> torch.device:
+    """"auto" -> cuda when available, else cpu; any other name as torch reads it."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
 def cpu_has_fast_bf16() -> bool:
     """True when the CPU has native bfloat16 matmuls (AVX512-BF16 or AMX tiles)."""
     cpu = torch.cpu

@@ -90,12 +90,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_here(job: RolloutJob, args: argparse.Namespace, out: Path) -> int:
-    import torch
-
     from grbo.data.womd import read_scenarios
+    from grbo.hardware import resolve_device
 
-    if job.device == "auto":
-        job.device = "cuda" if torch.cuda.is_available() else "cpu"
+    job.device = str(resolve_device(job.device))
     scenes = _limited(read_scenarios(args.data), args.limit, out)
     start = time.perf_counter()
     job.load()

@@ -30,6 +30,7 @@ import torch
 
 from grbo.errors import ConfigError, GrboError
 from grbo.fsutil import atomic_torch_save
+from grbo.hardware import resolve_device
 from grbo.train.config import save_config, to_dict
 from grbo.train.posttrain_config import PosttrainConfig
 from grbo.train.posttrain_log import (
@@ -51,12 +52,6 @@ class PosttrainResult:
     run_dir: Path
     checkpoint: Path  # the final policy (grbo.model.checkpoint format)
     last_row: dict[str, float]
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def method_class(name: str) -> type:
